@@ -1,0 +1,354 @@
+"""The Zenoh bus: sessions from configuration, typed publish / subscribe / query.
+
+Every service opens one `Bus`. By default it is a Zenoh peer listening on an ephemeral
+127.0.0.1 port and connecting to the bus router at tcp/127.0.0.1:7447, where any outside
+Zenoh tool can join too; multicast scouting is off. Zenoh callbacks never do work: they
+hand samples to a queue that a worker thread drains, so a slow handler cannot stall the
+session. Stream subscriptions use a bounded queue that drops the oldest sample and
+counts the drops; command subscriptions never drop. A payload that does not decode is
+reported on the error key (service, key, reason) and the subscriber keeps running.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import logging
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any, Callable, Iterable, TypeVar
+
+import zenoh
+
+from common import messages as m
+from common.config import BusConfig, Config
+from common.keys import Keys
+
+log = logging.getLogger(__name__)
+
+M = TypeVar("M", bound=m.Message)
+
+
+class BusError(RuntimeError):
+    """A query that got no answer, or an answer that is an error."""
+
+
+def zenoh_config(bus: BusConfig, role: str = "service") -> zenoh.Config:
+    """The zenoh.Config for a service (`role="service"`) or for the bus router."""
+    conf = zenoh.Config()
+    if role == "router":
+        mode, listen, connect = "router", bus.router_listen, []
+    else:
+        mode, listen, connect = bus.mode, bus.listen, bus.connect
+    conf.insert_json5("mode", json.dumps(mode))
+    conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(bus.multicast_scouting))
+    if bus.tls.enabled:
+        tls = {"root_ca_certificate": bus.tls.root_ca_certificate}
+        if bus.tls.listen_certificate:
+            tls["listen_certificate"] = bus.tls.listen_certificate
+            tls["listen_private_key"] = bus.tls.listen_private_key
+        conf.insert_json5("transport/link/tls", json.dumps(tls))
+    if bus.access_control.enabled:
+        conf.insert_json5("access_control", json.dumps(access_control_rules(bus)))
+    return conf
+
+
+def access_control_rules(bus: BusConfig) -> dict[str, Any]:
+    """Zenoh ACL: everyone may read; only allowed interfaces/subjects may send commands."""
+    p = bus.prefix
+    command_keys = [f"{p}/motion/command", f"{p}/session/command", f"{p}/sampler/capture",
+                    f"{p}/profiler/request", f"{p}/motion/ik"]
+    subjects = []
+    if bus.access_control.allowed_interfaces:
+        subjects.append({"id": "trusted_ifaces", "interfaces": bus.access_control.allowed_interfaces})
+    if bus.access_control.allowed_subjects:
+        subjects.append({"id": "trusted_certs",
+                         "cert_common_names": bus.access_control.allowed_subjects})
+    rules = [{"id": "deny_commands", "permission": "deny", "messages": ["put", "query"],
+              "flows": ["ingress"], "key_exprs": command_keys}]
+    policies = [{"rules": ["deny_commands"], "subjects": ["everyone"]}]
+    if subjects:
+        rules.append({"id": "allow_commands", "permission": "allow", "messages": ["put", "query"],
+                      "flows": ["ingress"], "key_exprs": command_keys})
+        policies.append({"rules": ["allow_commands"], "subjects": [s["id"] for s in subjects]})
+    subjects.append({"id": "everyone"})
+    return {"enabled": True, "default_permission": "allow", "rules": rules,
+            "subjects": subjects, "policies": policies}
+
+
+@dataclass
+class QueueStats:
+    received: int = 0
+    dropped: int = 0
+    rejected: int = 0
+
+
+class _Worker:
+    """A queue drained by one thread; bounded queues drop their oldest item."""
+
+    def __init__(self, name: str, handle: Callable[[Any], None], maxlen: int | None):
+        self.stats = QueueStats()
+        self._items: collections.deque = collections.deque()
+        self._maxlen = maxlen
+        self._cond = threading.Condition()
+        self._handle = handle
+        self._closed = False
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    def push(self, item: Any) -> None:
+        with self._cond:
+            if self._maxlen is not None and len(self._items) >= self._maxlen:
+                self._items.popleft()
+                self.stats.dropped += 1
+            self._items.append(item)
+            self.stats.received += 1
+            self._cond.notify()
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while not self._items and not self._closed:
+                    self._cond.wait()
+                if self._closed and not self._items:
+                    return
+                item = self._items.popleft()
+            self._handle(item)
+
+    def close(self, timeout: float = 2.0) -> None:
+        with self._cond:
+            self._closed = True
+            self._cond.notify()
+        if threading.current_thread() is not self._thread:
+            self._thread.join(timeout)
+
+
+class Publisher:
+    def __init__(self, bus: Bus, key: str, cls: type[m.Message], stream: bool):
+        self.key, self.cls = key, cls
+        self._pub = bus.session.declare_publisher(
+            key,
+            congestion_control=(zenoh.CongestionControl.DROP if stream
+                                else zenoh.CongestionControl.BLOCK),
+            priority=zenoh.Priority.DATA if stream else zenoh.Priority.DATA_HIGH,
+            reliability=zenoh.Reliability.BEST_EFFORT if stream else zenoh.Reliability.RELIABLE,
+        )
+
+    def put(self, msg: m.Message) -> None:
+        if not isinstance(msg, self.cls):
+            raise TypeError(f"{self.key} carries {self.cls.TYPE}, not {type(msg).__name__}")
+        self._pub.put(msg.encode())
+
+    def put_encoded(self, payload: bytes) -> None:
+        self._pub.put(payload)
+
+    @property
+    def has_subscribers(self) -> bool:
+        return bool(self._pub.matching_status.matching)
+
+    def undeclare(self) -> None:
+        self._pub.undeclare()
+
+
+class Subscription:
+    def __init__(self, bus: Bus, key: str, cls: type[m.Message] | None,
+                 handler: Callable[[Any], None], stream: bool, queue_size: int,
+                 raw: bool = False):
+        self.key = key
+        self._bus, self._cls, self._handler, self._raw = bus, cls, handler, raw
+        self._worker = _Worker(f"sub:{key}", self._process,
+                               maxlen=queue_size if stream else None)
+        self._sub = bus.session.declare_subscriber(key, self._on_sample)
+
+    @property
+    def stats(self) -> QueueStats:
+        return self._worker.stats
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        self._worker.push((str(sample.key_expr), sample.payload.to_bytes(), sample))
+
+    def _process(self, item: tuple[str, bytes, zenoh.Sample]) -> None:
+        key, payload, sample = item
+        if self._raw:
+            self._bus._call(self._handler, key, (key, payload, sample))
+            return
+        try:
+            msg = self._cls.decode(payload) if self._cls else m.decode_any(payload)
+        except m.MessageError as exc:
+            self._worker.stats.rejected += 1
+            self._bus.report_error(key, f"rejected payload: {exc}")
+            return
+        self._bus._call(self._handler, key, msg)
+
+    def undeclare(self) -> None:
+        self._sub.undeclare()
+        self._worker.close()
+
+
+class Queryable:
+    def __init__(self, bus: Bus, key: str, cls: type[m.Message],
+                 handler: Callable[[Any], Iterable[m.Message]]):
+        self.key = key
+        self._bus, self._cls, self._handler = bus, cls, handler
+        self._worker = _Worker(f"query:{key}", self._process, maxlen=None)
+        self._q = bus.session.declare_queryable(key, self._worker.push)
+
+    def _process(self, query: zenoh.Query) -> None:
+        key = str(query.key_expr)
+        try:
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            request = self._cls.decode(payload)
+        except m.MessageError as exc:
+            self._bus.report_error(key, f"rejected query: {exc}")
+            query.reply_err(str(exc).encode())
+            query.drop()
+            return
+        try:
+            for reply in self._handler(request):
+                query.reply(key, reply.encode())
+        except Exception as exc:  # the service reports and keeps serving
+            log.exception("query handler on %s failed", key)
+            self._bus.report_error(key, f"query failed: {exc}", getattr(request, "request_id", ""))
+            query.reply_err(f"{type(exc).__name__}: {exc}".encode())
+        finally:
+            query.drop()
+
+    def undeclare(self) -> None:
+        self._q.undeclare()
+        self._worker.close()
+
+
+class Bus:
+    """One service's Zenoh session, its liveliness token and its typed endpoints."""
+
+    def __init__(self, config: Config, service: str):
+        self.config = config
+        self.service = service
+        self.keys = Keys(config.bus.prefix)
+        self.session = zenoh.open(zenoh_config(config.bus))
+        self._closables: list[Any] = []
+        self._error_pub = Publisher(self, self.keys.error, m.ErrorReport, stream=False)
+        self._token: Any = None
+        self.errors_reported = 0
+
+    def announce(self) -> None:
+        """Declare this service alive (its liveliness token); call once it is ready."""
+        if self._token is None:
+            self._token = self.session.liveliness().declare_token(self.keys.alive(self.service))
+
+    def publisher(self, key: str, cls: type[m.Message], stream: bool = False) -> Publisher:
+        pub = Publisher(self, key, cls, stream)
+        self._closables.append(pub)
+        return pub
+
+    def subscribe(self, key: str, cls: type[M] | None, handler: Callable[[M], None],
+                  stream: bool = False, queue_size: int = 4) -> Subscription:
+        """`handler(msg)` runs on the subscription's own thread. cls=None: any type."""
+        sub = Subscription(self, key, cls, handler, stream, queue_size)
+        self._closables.append(sub)
+        return sub
+
+    def subscribe_raw(self, key: str, handler: Callable[[tuple[str, bytes, Any]], None],
+                      stream: bool = False, queue_size: int = 64) -> Subscription:
+        """`handler((key, payload, sample))` for services that store bytes (the recorder)."""
+        sub = Subscription(self, key, None, handler, stream, queue_size, raw=True)
+        self._closables.append(sub)
+        return sub
+
+    def queryable(self, key: str, cls: type[M],
+                  handler: Callable[[M], Iterable[m.Message]]) -> Queryable:
+        q = Queryable(self, key, cls, handler)
+        self._closables.append(q)
+        return q
+
+    def query(self, key: str, request: m.Message, reply_cls: type[M],
+              timeout: float = 10.0) -> list[M]:
+        """Send a query and collect every reply; raises BusError on none or on an error."""
+        replies = self.session.get(key, payload=request.encode(), timeout=timeout,
+                                   consolidation=zenoh.ConsolidationMode.NONE,
+                                   target=zenoh.QueryTarget.ALL)
+        out: list[M] = []
+        for reply in replies:
+            if reply.ok is None:
+                raise BusError(f"{key}: {reply.err.payload.to_bytes().decode(errors='replace')}")
+            out.append(reply_cls.decode(reply.ok.payload.to_bytes()))
+        if not out:
+            raise BusError(f"{key}: no reply within {timeout:.1f} s (is the service running?)")
+        return out
+
+    def report_error(self, key: str, reason: str, request_id: str = "") -> None:
+        self.errors_reported += 1
+        log.warning("%s: %s", key, reason)
+        try:
+            self._error_pub.put(m.ErrorReport(service=self.service, key=key, reason=reason,
+                                              request_id=request_id))
+        except Exception:  # the report is also in the log; never let it take the service down
+            log.exception("could not publish error report")
+
+    def _call(self, handler: Callable[[Any], None], key: str, arg: Any) -> None:
+        try:
+            handler(arg)
+        except Exception as exc:
+            log.exception("handler for %s failed", key)
+            self.report_error(key, f"{type(exc).__name__}: {exc}",
+                              getattr(arg, "request_id", "") if isinstance(arg, m.Message) else "")
+
+    def alive_services(self, timeout: float = 1.0) -> set[str]:
+        names = set()
+        for reply in self.session.liveliness().get(self.keys.alive("*"), timeout=timeout):
+            if reply.ok is not None:
+                names.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+        return names
+
+    def wait_for_services(self, services: Iterable[str], timeout: float = 30.0) -> set[str]:
+        """Wait until every named service holds its liveliness token; returns the missing."""
+        wanted = set(services)
+        deadline = time.monotonic() + timeout
+        while True:
+            missing = wanted - self.alive_services()
+            if not missing or time.monotonic() > deadline:
+                return missing
+            time.sleep(0.1)
+
+    def close(self, timeout: float = 3.0) -> None:
+        for item in reversed(self._closables):
+            try:
+                item.undeclare()
+            except Exception:
+                log.debug("undeclare failed", exc_info=True)
+        self._closables.clear()
+        # Closing a Zenoh session has hung in some binding versions: bound the wait.
+        done = threading.Event()
+
+        def _close() -> None:
+            try:
+                if self._token is not None:
+                    self._token.undeclare()
+                self.session.close()
+            finally:
+                done.set()
+
+        threading.Thread(target=_close, daemon=True).start()
+        if not done.wait(timeout):
+            log.warning("zenoh session of %s did not close within %.1f s", self.service, timeout)
+
+    def __enter__(self) -> Bus:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
+def run_router(config: Config, stop: threading.Event) -> None:
+    """Hold a Zenoh router session where the services meet, until `stop` is set."""
+    session = zenoh.open(zenoh_config(config.bus, role="router"))
+    token = session.liveliness().declare_token(Keys(config.bus.prefix).alive("router"))
+    log.info("bus router listening on %s", ", ".join(config.bus.router_listen))
+    try:
+        stop.wait()
+    finally:
+        token.undeclare()
+        session.close()

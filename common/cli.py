@@ -1,0 +1,82 @@
+"""The `surfpath` command: one subcommand per user task, each implemented by its service.
+
+Subcommands are imported only when run, so `surfpath status` does not load open3d.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+# name -> (module:function taking argv and returning an exit code, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "demo": ("services.session.demo:main", "full simulated inspection of the default scene"),
+    "up": ("services.session.up:main", "start every service from compose.yaml"),
+    "status": ("services.session.up:status_main", "list the services alive on the bus"),
+    "inspect": ("services.session.client:main", "run an inspection session on running services"),
+    "run": ("common.cli:run_service", "run one service in the foreground: surfpath run NAME"),
+    "camera": ("services.camera.cli:main", "camera tools: render, list"),
+    "ik": ("services.motion.cli:ik_main", "check poses with inverse kinematics"),
+    "path": ("services.targets.cli:main", "saved paths: show, import, export, offset"),
+    "replay": ("services.recorder.replay:main", "republish an MCAP recording onto the bus"),
+    "export": ("services.recorder.export:main", "write an MCAP copy with JSON channels"),
+    "view": ("services.viewer.service:view_main", "show the bus or a recording in Rerun"),
+    "eval": ("services.evaluation.cli:main", "score planned paths against ground truth"),
+    "bench": ("benchmarks.run_all:main", "run every benchmark and print the figures"),
+    "config": ("common.cli:config_main", "show or check the configuration"),
+}
+
+SERVICES = ("router", "camera", "sampler", "profiler", "targets", "motion", "recorder",
+            "viewer", "session")
+
+
+def _load(target: str):
+    module, func = target.split(":")
+    return getattr(importlib.import_module(module), func)
+
+
+def run_service(argv: list[str]) -> int:
+    if not argv or argv[0] not in SERVICES:
+        print(f"usage: surfpath run {{{','.join(SERVICES)}}} [options]", file=sys.stderr)
+        return 2
+    return _load(f"services.{argv[0]}.service:main")(argv[1:])
+
+
+def config_main(argv: list[str]) -> int:
+    import argparse
+    import json
+
+    from common.config import ConfigError, add_config_args, config_from_args, to_dict
+
+    parser = argparse.ArgumentParser(prog="surfpath config")
+    parser.add_argument("action", choices=("show", "check"))
+    add_config_args(parser)
+    args = parser.parse_args(argv)
+    try:
+        config = config_from_args(args)
+    except ConfigError as exc:
+        print(f"configuration error: {exc}", file=sys.stderr)
+        return 2
+    if args.action == "show":
+        print(json.dumps(to_dict(config), indent=2))
+    else:
+        print("configuration ok")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if not argv or argv[0] in ("-h", "--help"):
+        print("usage: surfpath COMMAND [ARGS]\n\ncommands:")
+        for name, (_, doc) in COMMANDS.items():
+            print(f"  {name:<9} {doc}")
+        return 0 if argv else 2
+    name, rest = argv[0], argv[1:]
+    if name not in COMMANDS:
+        print(f"surfpath: unknown command {name!r} (see surfpath --help)", file=sys.stderr)
+        return 2
+    return int(_load(COMMANDS[name][0])(rest) or 0)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,19 @@
+"""Logging set-up shared by every service and command."""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+
+
+def setup_logging(name: str, level: str | None = None) -> logging.Logger:
+    level = level or os.environ.get("SURFPATH_LOG", "INFO")
+    logging.basicConfig(
+        level=level.upper(),
+        format=f"%(asctime)s.%(msecs)03d {name} %(levelname)s %(name)s: %(message)s",
+        datefmt="%H:%M:%S",
+        stream=sys.stderr,
+        force=True,
+    )
+    return logging.getLogger(name)

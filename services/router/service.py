@@ -1,0 +1,29 @@
+"""A Zenoh router session on `bus.router_listen`, so no separate broker is installed."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+
+from common.bus import run_router
+from common.config import ConfigError, add_config_args, config_from_args
+from common.log import setup_logging
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="surfpath run router", description=__doc__)
+    add_config_args(parser)
+    args = parser.parse_args(argv)
+    setup_logging("router")
+    try:
+        config = config_from_args(args)
+    except ConfigError as exc:
+        print(f"surfpath router: configuration error: {exc}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    run_router(config, stop)
+    return 0
