@@ -1,0 +1,107 @@
+"""Shared fixtures: a free loopback port per test, a real bus router on it, bus configs."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from common.bus import Bus, run_router
+from common.config import Config, load_config
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED_MESHES = ROOT.parent / "shared" / "meshes"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def bus_overrides(port: int) -> list[str]:
+    endpoint = f'["tcp/127.0.0.1:{port}"]'
+    return [f"bus.router_listen={endpoint}", f"bus.connect={endpoint}"]
+
+
+def bus_env(port: int) -> dict[str, str]:
+    """Environment for service subprocesses that meet at the test's router."""
+    endpoint = f'["tcp/127.0.0.1:{port}"]'
+    env = dict(os.environ)
+    env["SURFPATH__BUS__ROUTER_LISTEN"] = endpoint
+    env["SURFPATH__BUS__CONNECT"] = endpoint
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
+
+
+@pytest.fixture
+def port() -> int:
+    return free_port()
+
+
+@pytest.fixture
+def config(port: int) -> Config:
+    return load_config(overrides=bus_overrides(port), env={})
+
+
+@pytest.fixture
+def router(config: Config):
+    """A real Zenoh router on the test's port, in a thread."""
+    stop = threading.Event()
+    thread = threading.Thread(target=run_router, args=(config, stop), daemon=True)
+    thread.start()
+    time.sleep(0.2)
+    yield config
+    stop.set()
+    thread.join(5)
+
+
+@pytest.fixture
+def make_bus(router: Config):
+    """Open real bus sessions for named services; all are closed after the test."""
+    opened: list[Bus] = []
+
+    def _open(service: str, cfg: Config | None = None) -> Bus:
+        bus = Bus(cfg or router, service)
+        bus.announce()
+        opened.append(bus)
+        return bus
+
+    yield _open
+    for bus in opened:
+        bus.close()
+
+
+def start_service(name: str, port: int, *args: str, env: dict[str, str] | None = None):
+    """Start `python -m services.NAME` against the test's router; the caller stops it."""
+    full_env = bus_env(port)
+    full_env.update(env or {})
+    return subprocess.Popen([sys.executable, "-m", f"services.{name}", *args], cwd=ROOT,
+                            env=full_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+
+
+def stop_service(proc: subprocess.Popen, timeout: float = 5.0) -> str:
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    return proc.stdout.read() if proc.stdout else ""
+
+
+def wait_until(predicate, timeout: float = 10.0, interval: float = 0.02) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(interval)
+    return predicate()

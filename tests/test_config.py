@@ -1,0 +1,91 @@
+"""Configuration: original defaults, the shipped file, and errors that name the key."""
+
+from __future__ import annotations
+
+import configparser
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from common.config import Config, ConfigError, load_config, to_dict
+
+ROOT = Path(__file__).resolve().parents[1]
+ORIGINAL = ROOT.parent / "shared" / "reference" / "original-config.ini"
+
+
+def test_defaults_are_the_originals():
+    if not ORIGINAL.exists():
+        pytest.skip("original-config.ini not present")
+    ini = configparser.ConfigParser()
+    ini.read(ORIGINAL)
+    cfg = load_config(env={})
+    for key, text in ini["Settings"].items():
+        name = "debug" if key == "dbug" else key
+        value = getattr(cfg.pipeline, name)
+        expected = type(value)(text == "True") if isinstance(value, bool) else type(value)(text)
+        assert value == expected, key
+    poses = {k[len("initial_coordinates_"):]: v for k, v in ini["Init_Pose"].items()}
+    for name, pose in cfg.start_poses.items():
+        assert pose.pose == eval(poses[name])  # noqa: S307 - trusted reference file
+        assert pose.joints == eval(poses[f"{name}_joint"])  # noqa: S307
+    assert len(cfg.start_poses) == 12
+
+
+def test_shipped_file_equals_defaults():
+    shipped = load_config(ROOT / "surfpath.toml", env={})
+    assert to_dict(shipped) == to_dict(Config())
+    # and it lists every parameter, not a subset
+    data = tomllib.loads((ROOT / "surfpath.toml").read_text())
+    for section, values in to_dict(Config()).items():
+        if section != "start_poses":
+            assert set(data[section]) >= {k for k, v in values.items() if not isinstance(v, dict)}
+
+
+def _write(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "c.toml"
+    path.write_text(text)
+    return path
+
+
+@pytest.mark.parametrize("text, key", [
+    ("[pipeline]\nspacng = 0.02\n", "pipeline.spacng"),
+    ("[pipelin]\nspacing = 0.02\n", "pipelin"),
+    ("[pipeline]\nspacing = 'wide'\n", "pipeline.spacing"),
+    ("[pipeline]\nsamples = 0\n", "pipeline.samples"),
+    ("[pipeline]\ntgt_reverse = 1\n", "pipeline.tgt_reverse"),
+    ("[motion]\nunreachable_policy = 'ignore'\n", "motion.unreachable_policy"),
+    ("[camera.noise]\nstrobe_duty = 1.5\n", "camera.noise.strobe_duty"),
+    ("[session]\nstart_pose = 'upside_down'\n", "session.start_pose"),
+    ("[start_poses.mine]\npose = [0, 0, 0]\njoints = [0, 0, 0, 0, 0, 0, 0]\n", "start_poses.mine"),
+])
+def test_bad_values_name_the_key(tmp_path: Path, text: str, key: str):
+    with pytest.raises(ConfigError) as info:
+        load_config(_write(tmp_path, text), env={})
+    assert key in str(info.value)
+
+
+def test_overrides_env_then_command_line(tmp_path: Path):
+    path = _write(tmp_path, "[pipeline]\nspacing = 0.02\nsamples = 3\n")
+    cfg = load_config(path, env={"SURFPATH__PIPELINE__SPACING": "0.03"})
+    assert cfg.pipeline.spacing == 0.03 and cfg.pipeline.samples == 3
+    cfg = load_config(path, ["pipeline.spacing=0.04", 'bus.connect=["tcp/10.0.0.2:7447"]'],
+                      env={"SURFPATH__PIPELINE__SPACING": "0.03"})
+    assert cfg.pipeline.spacing == 0.04 and cfg.bus.connect == ["tcp/10.0.0.2:7447"]
+    with pytest.raises(ConfigError, match="pipeline.spacing"):
+        load_config(None, ["pipeline.spacing=-1"], env={})
+    with pytest.raises(ConfigError, match="pipeline.epss"):
+        load_config(None, env={"SURFPATH__PIPELINE__EPSS": "1"})
+
+
+def test_missing_file_and_bad_toml(tmp_path: Path):
+    with pytest.raises(ConfigError, match="does not exist"):
+        load_config(tmp_path / "nope.toml", env={})
+    with pytest.raises(ConfigError, match="c.toml"):
+        load_config(_write(tmp_path, "[pipeline\n"), env={})
+
+
+def test_user_start_pose_added(tmp_path: Path):
+    text = "[start_poses.mine]\npose = [0.3, 0, 0.5, 1, 0, 0, 0]\njoints = [0, -0.7, 0, -2.3, 0, 1.5, 0.7]\n"
+    cfg = load_config(_write(tmp_path, text), env={})
+    assert "mine" in cfg.start_poses and len(cfg.start_poses) == 13
