@@ -1,0 +1,130 @@
+"""The recorder service: the bus into `McapRecorder`, with flushing and error reports."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import threading
+import time
+from typing import Any
+
+import zenoh
+
+from common.bus import Bus, Subscription
+from common.config import Config
+from common.service import service_main
+from services.recorder.writer import McapRecorder, RecorderError
+
+log = logging.getLogger(__name__)
+
+# Frames at 30 fps x 1.5 MB: a second of them may wait while a chunk is compressed.
+FRAME_QUEUE = 30
+# While the file cannot be written, try a new one at most this often.
+RETRY_S = 2.0
+
+
+def sample_time_ns(sample: Any) -> int | None:
+    """The Zenoh timestamp of a sample in ns since the UNIX epoch, when it has one."""
+    ts = getattr(sample, "timestamp", None)
+    return ts.get_time_as_ntp64().as_nanos() if ts is not None else None
+
+
+class RecorderService:
+    """Subscribes to the recorded keys and writes each sample, reporting failures."""
+
+    def __init__(self, bus: Bus, config: Config, recorder: McapRecorder | None = None):
+        self.bus = bus
+        self.keys = bus.keys
+        self.recorder = recorder or McapRecorder.from_config(config.recorder, bus.keys)
+        self.patterns = [zenoh.KeyExpr(f"{self.keys.prefix}/{k}") for k in config.recorder.keys]
+        self._frames = zenoh.KeyExpr(self.keys.camera_frame("*"))
+        self._subs: list[Subscription] = []
+        self._stop = threading.Event()
+        self._timer = threading.Thread(target=self._flush_loop, name="recorder-flush",
+                                       daemon=True)
+        self._reported: set[str] = set()
+        self._failing_since: float | None = None
+        self._last_attempt = 0.0
+        self._lock = threading.Lock()
+
+    def start(self) -> None:
+        for pattern in self.patterns:
+            # Reliable and never dropping: commands and results must all be on file.
+            self._subs.append(self.bus.subscribe_raw(str(pattern), self._on_reliable))
+        if any(p.intersects(self._frames) for p in self.patterns):
+            self._subs.append(self.bus.subscribe_raw(str(self._frames), self._on_frame,
+                                                     stream=True, queue_size=FRAME_QUEUE))
+        self._timer.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._timer.join(2.0)
+        for sub in self._subs:
+            sub.undeclare()
+        try:
+            self.recorder.close()
+        except RecorderError as exc:
+            self.bus.report_error(self.keys.everything, str(exc))
+        log.info("recorded %d messages in %d file(s); %d frames dropped from the queue, "
+                 "%d lost to write errors", self.recorder.stats.messages,
+                 len(self.recorder.stats.files), self.frames_dropped,
+                 self.recorder.stats.lost_to_errors)
+
+    @property
+    def frames_dropped(self) -> int:
+        return sum(s.stats.dropped for s in self._subs)
+
+    def _on_reliable(self, item: tuple[str, bytes, Any]) -> None:
+        if self._frames.intersects(item[0]):
+            return  # the frame stream has its own bounded queue
+        self._record(item)
+
+    def _on_frame(self, item: tuple[str, bytes, Any]) -> None:
+        if any(p.intersects(item[0]) for p in self.patterns):
+            self._record(item)
+
+    def _record(self, item: tuple[str, bytes, Any]) -> None:
+        key, payload, sample = item
+        with self._lock:
+            if self._failing_since is not None:
+                if time.monotonic() - self._last_attempt < RETRY_S:
+                    self.recorder.stats.lost_to_errors += 1
+                    return
+        try:
+            written = self.recorder.write(key, payload, sample_time_ns(sample))
+        except RecorderError as exc:
+            self._on_error(exc)
+            return
+        with self._lock:
+            if self._failing_since is not None:
+                log.info("recording again after %.1f s of write errors",
+                         time.monotonic() - self._failing_since)
+                self._failing_since = None
+        if not written and key not in self._reported:
+            self._reported.add(key)
+            self.bus.report_error(key, "no message type for this key: not recorded")
+
+    def _on_error(self, exc: RecorderError) -> None:
+        with self._lock:
+            first = self._failing_since is None
+            if first:
+                self._failing_since = time.monotonic()
+            self._last_attempt = time.monotonic()
+        if first:  # one report per failing episode, not one per message
+            self.bus.report_error(self.keys.everything, str(exc))
+
+    def _flush_loop(self) -> None:
+        interval = self.recorder.flush_interval_s / 2
+        while not self._stop.wait(interval):
+            try:
+                self.recorder.flush_if_due()
+            except RecorderError as exc:
+                self._on_error(exc)
+
+
+def _factory(bus: Bus, config: Config, args: argparse.Namespace) -> RecorderService:
+    return RecorderService(bus, config)
+
+
+def main(argv: list[str] | None = None) -> int:
+    return service_main("recorder", _factory, argv, description=__doc__)
