@@ -455,6 +455,7 @@ class PointCloud(Message):
     normals: np.ndarray | None = array("float32", None, 3, optional=True)
     colors: np.ndarray | None = array("uint8", None, 3, optional=True)
     viewpoint: np.ndarray = array("float64", 3)  # camera position the cloud was seen from
+    view_axis: np.ndarray | None = array("float64", 3, optional=True)  # optical axis (world)
     sample_counts: list[int] = field(default_factory=list)
     kept_samples: list[int] = field(default_factory=list)
     session_id: str = ""
