@@ -1,0 +1,3 @@
+from services.targets.service import main
+
+raise SystemExit(main())
