@@ -89,6 +89,7 @@ class McapRecorder:
         self._channels: dict[str, int] = {}
         self._sequence: dict[str, int] = {}
         self._unflushed = 0
+        self._unflushed_bytes = 0
         self._last_flush = time.monotonic()
         self._closed_bytes = 0
 
@@ -114,6 +115,8 @@ class McapRecorder:
             return False
         with self._lock:
             try:
+                if self._writer is not None and self._age_due():
+                    self._finish()
                 if self._writer is None:
                     self._open()
                 channel = self._channel(key, cls)
@@ -127,8 +130,9 @@ class McapRecorder:
                 self.stats.messages += 1
                 self.stats.payload_bytes += len(payload)
                 self._unflushed += 1
+                self._unflushed_bytes += len(payload)
                 self._flush_if_due()
-                if self._rotation_due():
+                if self._stream.tell() + self._unflushed_bytes >= self.rotate_bytes:
                     self._finish()
             except OSError as exc:
                 self.stats.lost_to_errors += self._unflushed or 1
@@ -171,8 +175,8 @@ class McapRecorder:
             path = self.directory / f"surfpath-{stamp}-{n}.mcap"
             n += 1
         stream = open(path, "xb")
-        writer = Writer(stream, chunk_size=self.chunk_size,
-                        compression=COMPRESSION[self.compression])
+        # Chunks are closed here (by size or age), so the open chunk's size is known.
+        writer = Writer(stream, chunk_size=1 << 62, compression=COMPRESSION[self.compression])
         writer.start(profile=PROFILE, library=LIBRARY)
         self._stream, self._writer, self._file = stream, writer, FileStats(path)
         self._schemas.clear()
@@ -198,14 +202,13 @@ class McapRecorder:
     def _flush_if_due(self) -> None:
         if self._writer is None or not self._unflushed:
             return
-        if time.monotonic() - self._last_flush >= self.flush_interval_s:
+        if (self._unflushed_bytes >= self.chunk_size
+                or time.monotonic() - self._last_flush >= self.flush_interval_s):
             self._writer.flush()
-            self._unflushed = 0
+            self._unflushed = self._unflushed_bytes = 0
             self._last_flush = time.monotonic()
 
-    def _rotation_due(self) -> bool:
-        if self._stream.tell() >= self.rotate_bytes:
-            return True
+    def _age_due(self) -> bool:
         return self.rotate_s > 0 and time.monotonic() - self._file.opened_monotonic >= self.rotate_s
 
     def _finish(self) -> None:
@@ -218,7 +221,7 @@ class McapRecorder:
         log.info("closed %s: %d messages, %.1f MB of payload", self._file.path,
                  self._file.messages, self._file.payload_bytes / 1e6)
         self._writer = self._stream = self._file = None
-        self._unflushed = 0
+        self._unflushed = self._unflushed_bytes = 0
 
     def _abandon(self) -> None:
         """Drop a file that failed; what reached the disk stays readable as truncated."""
@@ -228,4 +231,4 @@ class McapRecorder:
             except OSError:
                 log.debug("closing a failed recording also failed", exc_info=True)
         self._writer = self._stream = self._file = None
-        self._unflushed = 0
+        self._unflushed = self._unflushed_bytes = 0
