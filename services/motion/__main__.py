@@ -1,0 +1,3 @@
+from services.motion.service import main
+
+raise SystemExit(main())

@@ -1,0 +1,181 @@
+"""Collision checks of a Panda configuration: against itself and against the scene.
+
+The Panda's collision meshes (URDF) go into a pinocchio GeometryModel with every pair
+of links, minus the pairs the SRDF disables (adjacent links, pairs that never touch).
+The D435 on the hand is added as a box, checked against the links it can swing into.
+Scene objects are world-fixed geometry: "object" and "distractor" meshes as BVH models,
+flat "ground" meshes as a slab below their surface, so a link under the floor counts too.
+The base link stands on the ground and is not checked against it.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from typing import Any, Iterable
+
+import numpy as np
+
+from common.robot import ARM_JOINTS, HAND_FRAME, srdf_path, urdf_path
+from common.geometry import rpy_matrix, transform
+
+log = logging.getLogger(__name__)
+
+CAMERA_BODY = "camera_d435"
+# The D435 body (90 x 25 x 25 mm) in its bottom screw frame: x out of the glass, y along
+# the long side, z up from the screw; the screw sits under the middle of the body. Its
+# depth is taken as 20 mm because the Panda's collision hulls are already inflated: with
+# 25 mm the original's left_extended_low start pose would touch link 5.
+_CAMERA_SIZE = (0.020, 0.090, 0.025)
+_CAMERA_CENTRE = (-0.006, 0.0, 0.0125)
+_T_HAND_SCREW = transform(rpy_matrix(np.pi, -np.pi / 2, 0.0), (0.045, 0.0, -0.035))
+# Links the camera is mounted on or right beside: contact with them is the mount itself.
+_CAMERA_MOUNT_LINKS = ("panda_hand", "panda_link7", "panda_leftfinger", "panda_rightfinger",
+                       "panda_link6")
+_FLAT_M = 0.01  # a ground mesh thinner than this is a floor: checked as a slab
+_SLAB_M = 1.0
+_FINGER_OPENING = 0.04
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    """A world-frame triangle mesh the arm must not touch."""
+
+    name: str
+    role: str
+    vertices: np.ndarray  # (V, 3)
+    triangles: np.ndarray  # (T, 3)
+
+
+def obstacles_from_meshes(meshes: Iterable[Any], role: str = "object",
+                          prefix: str = "mesh") -> list[Obstacle]:
+    """Obstacles from open3d TriangleMeshes (world frame)."""
+    out = []
+    for i, mesh in enumerate(meshes):
+        out.append(Obstacle(f"{prefix}{i}", role, np.asarray(mesh.vertices, dtype=float),
+                            np.asarray(mesh.triangles, dtype=np.int64)))
+    return out
+
+
+def obstacles_from_scene(scene: Any) -> list[Obstacle]:
+    """Obstacles from a `common.scene.Scene` (objects with name, role and mesh)."""
+    return [Obstacle(o.name, o.role, np.asarray(o.mesh.vertices, dtype=float),
+                     np.asarray(o.mesh.triangles, dtype=np.int64)) for o in scene.objects]
+
+
+def load_scene_obstacles(name_or_path: str) -> list[Obstacle]:
+    from common.scene import load_scene
+
+    return obstacles_from_scene(load_scene(name_or_path))
+
+
+class CollisionChecker:
+    """Self-collision and scene collision of arm configurations q (7,)."""
+
+    def __init__(self, obstacles: Iterable[Obstacle] = (), self_collisions: bool = True):
+        import coal
+        import pinocchio as pin
+
+        self._pin = pin
+        t0 = time.perf_counter()
+        self.model = pin.buildModelFromUrdf(str(urdf_path()))
+        self.geom = pin.buildGeomFromUrdf(self.model, str(urdf_path()), pin.GeometryType.COLLISION)
+        self._arm_index = np.array([self.model.joints[self.model.getJointId(n)].idx_q
+                                    for n in ARM_JOINTS])
+        self._q = pin.neutral(self.model)
+        for name in ("panda_finger_joint1", "panda_finger_joint2"):
+            jid = self.model.getJointId(name)
+            if jid < self.model.njoints:
+                self._q[self.model.joints[jid].idx_q] = _FINGER_OPENING
+        robot_ids = list(range(len(self.geom.geometryObjects)))
+        if self_collisions:
+            self.geom.addAllCollisionPairs()
+            pin.removeCollisionPairs(self.model, self.geom, str(srdf_path()))
+        camera_id = self._add_camera(coal)
+        for gid in robot_ids:
+            if self._link(gid) not in _CAMERA_MOUNT_LINKS and self_collisions:
+                self.geom.addCollisionPair(pin.CollisionPair(gid, camera_id))
+        robot_ids.append(camera_id)
+        self.obstacles = list(obstacles)
+        for obstacle in self.obstacles:
+            oid = self._add_obstacle(coal, obstacle)
+            for gid in robot_ids:
+                if obstacle.role == "ground" and self._link(gid) == "panda_link0":
+                    continue
+                self.geom.addCollisionPair(pin.CollisionPair(gid, oid))
+        self.data = self.model.createData()
+        self.geom_data = pin.GeometryData(self.geom)
+        self.pairs = len(self.geom.collisionPairs)
+        log.debug("collision model: %d geometries, %d pairs, %d obstacles in %.0f ms",
+                  len(self.geom.geometryObjects), self.pairs, len(self.obstacles),
+                  (time.perf_counter() - t0) * 1e3)
+
+    def _link(self, gid: int) -> str:
+        obj = self.geom.geometryObjects[gid]
+        if obj.name == CAMERA_BODY:
+            return CAMERA_BODY
+        if obj.parentJoint == 0 and obj.name.startswith("obstacle:"):
+            return obj.name
+        return self.model.frames[obj.parentFrame].name
+
+    def _add_camera(self, coal: Any) -> int:
+        pin = self._pin
+        hand = self.model.getFrameId(HAND_FRAME)
+        frame = self.model.frames[hand]
+        T_hand_box = _T_HAND_SCREW @ transform(t=_CAMERA_CENTRE)
+        placement = frame.placement * pin.SE3(T_hand_box[:3, :3], T_hand_box[:3, 3])
+        obj = pin.GeometryObject(CAMERA_BODY, frame.parentJoint, hand, placement,
+                                 coal.Box(*_CAMERA_SIZE))
+        return self.geom.addGeometryObject(obj)
+
+    def _add_obstacle(self, coal: Any, obstacle: Obstacle) -> int:
+        pin = self._pin
+        v = obstacle.vertices
+        lo, hi = v.min(axis=0), v.max(axis=0)
+        if obstacle.role == "ground" and hi[2] - lo[2] < _FLAT_M:
+            size = np.maximum(hi - lo, 1e-3)
+            size[2] = _SLAB_M
+            centre = (lo + hi) / 2.0
+            centre[2] = hi[2] - _SLAB_M / 2.0
+            shape = coal.Box(*size)
+            placement = pin.SE3(np.eye(3), centre)
+        else:
+            shape = coal.BVHModelOBBRSS()
+            shape.beginModel(len(obstacle.triangles), len(v))
+            shape.addVertices(np.ascontiguousarray(v))
+            shape.addTriangles(np.ascontiguousarray(obstacle.triangles))
+            shape.endModel()
+            placement = pin.SE3.Identity()
+        obj = pin.GeometryObject(f"obstacle:{obstacle.name}", 0, 0, placement, shape)
+        return self.geom.addGeometryObject(obj)
+
+    def collisions(self, q: np.ndarray, first_only: bool = True) -> list[tuple[str, str]]:
+        """Colliding (body, body) pairs at arm configuration q; obstacles as "obstacle:NAME"."""
+        pin = self._pin
+        full = self._q.copy()
+        full[self._arm_index] = q
+        pin.computeCollisions(self.model, self.data, self.geom, self.geom_data, full, first_only)
+        out = []
+        for k, result in enumerate(self.geom_data.collisionResults):
+            if result.isCollision():
+                pair = self.geom.collisionPairs[k]
+                out.append((self._link(pair.first), self._link(pair.second)))
+                if first_only:
+                    break
+        return out
+
+    def reason(self, q: np.ndarray) -> str:
+        """"" when q is collision-free, else which links / which object collide."""
+        hits = self.collisions(q)
+        if not hits:
+            return ""
+        a, b = hits[0]
+        if b.startswith("obstacle:"):
+            name = b.split(":", 1)[1]
+            role = next((o.role for o in self.obstacles if o.name == name), "object")
+            return f"collision: {a} touches scene {role} '{name}'"
+        return f"self-collision: {a} touches {b}"
+
+    def check_many(self, Q: np.ndarray) -> list[str]:
+        return [self.reason(q) for q in np.asarray(Q, dtype=float)]

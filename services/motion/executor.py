@@ -1,0 +1,225 @@
+"""Executing joint trajectories: the backend interface and the simulated arm.
+
+`ArmBackend` is the contract a real arm driver (e.g. a Franka FCI bridge) implements:
+report the joint state, follow a trajectory (blocking until it ends), and stop, pause
+or resume it from another thread. `SimulatedArm` plays trajectories in real time (times
+`sim_speed`) on one clock thread, which publishes the joint state at `joint_state_hz`
+while moving and at `idle_hz` while idle, so the camera always knows the arm's pose.
+Stop and pause do not freeze the arm on the spot: the playback rate ramps down to zero
+over the time the slowest-braking joint needs at full speed (v_max / a_max), as a real
+arm brakes along its path; resume ramps it back up.
+"""
+
+from __future__ import annotations
+
+import abc
+import logging
+import threading
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from common import messages as m
+from common.robot import ARM_JOINTS
+from services.motion.trajectory import Trajectory
+
+log = logging.getLogger(__name__)
+
+
+class ArmBusy(RuntimeError):
+    """A trajectory was given while another one is still being followed."""
+
+
+@dataclass(frozen=True)
+class ArmState:
+    q: np.ndarray
+    dq: np.ndarray
+    moving: bool
+    paused: bool
+
+
+@dataclass(frozen=True)
+class FollowOutcome:
+    status: str  # completed or stopped
+    targets_reached: int
+    duration_s: float  # wall time
+    reason: str = ""
+
+
+class ArmBackend(abc.ABC):
+    """What the motion service needs from an arm, simulated or real."""
+
+    joint_names: tuple[str, ...] = ARM_JOINTS
+
+    @abc.abstractmethod
+    def state(self) -> ArmState:
+        """The current joint positions (rad) and velocities (rad/s)."""
+
+    @abc.abstractmethod
+    def follow(self, trajectory: Trajectory) -> FollowOutcome:
+        """Follow `trajectory` from its start; block until it completes or is stopped.
+        Raises ArmBusy while another trajectory runs."""
+
+    @abc.abstractmethod
+    def stop(self) -> bool:
+        """Brake to rest and end the current trajectory; False when nothing moves."""
+
+    @abc.abstractmethod
+    def pause(self) -> bool:
+        """Brake to rest, keeping the trajectory to resume; False when nothing moves."""
+
+    @abc.abstractmethod
+    def resume(self) -> bool:
+        """Continue a paused trajectory; False when none is paused."""
+
+    def close(self) -> None:
+        """Release the arm (stop threads, disconnect)."""
+
+
+class _Playback:
+    def __init__(self, trajectory: Trajectory):
+        self.trajectory = trajectory
+        self.t = 0.0  # trajectory time
+        self.rate = 1.0  # playback rate: 1 full speed, 0 at rest
+        self.target_rate = 1.0
+        self.stopping = False
+        self.done = threading.Event()
+        self.status = ""
+        self.started = time.monotonic()
+        self.last_tick = self.started
+        braking = trajectory.limits.velocity / trajectory.limits.acceleration
+        self.ramp_s = float(braking.max())
+
+
+class SimulatedArm(ArmBackend):
+    """A kinematic Panda that plays trajectories and streams its joint state."""
+
+    def __init__(self, q0: np.ndarray, publish: Callable[[m.JointState], None] | None = None,
+                 rate_hz: float = 100.0, idle_hz: float = 10.0, sim_speed: float = 1.0):
+        q0 = np.asarray(q0, dtype=float)
+        if q0.shape != (7,):
+            raise ValueError(f"q0 must have 7 joint angles, got shape {q0.shape}")
+        self._q = q0.copy()
+        self._dq = np.zeros(7)
+        self._publish = publish
+        self.rate_hz, self.idle_hz, self.sim_speed = rate_hz, idle_hz, sim_speed
+        self._lock = threading.Lock()
+        self._wake = threading.Event()
+        self._closed = threading.Event()
+        self._play: _Playback | None = None
+        self._paused = False
+        self.seq = 0
+        self.late_ticks = 0
+        self._thread = threading.Thread(target=self._clock, name="sim-arm", daemon=True)
+        self._thread.start()
+
+    # -- ArmBackend ----------------------------------------------------------------------
+    def state(self) -> ArmState:
+        with self._lock:
+            return ArmState(self._q.copy(), self._dq.copy(), self._play is not None,
+                            self._paused)
+
+    def follow(self, trajectory: Trajectory) -> FollowOutcome:
+        with self._lock:
+            if self._play is not None:
+                raise ArmBusy("the arm is already following a trajectory")
+            start = trajectory.waypoints[0]
+            if np.abs(start - self._q).max() > 1e-6:
+                raise ValueError("trajectory does not start at the arm's joint state "
+                                 f"(off by {np.abs(start - self._q).max():.4f} rad)")
+            play = _Playback(trajectory)
+            self._play = play
+            self._paused = False
+        self._wake.set()
+        play.done.wait()
+        return FollowOutcome(play.status, play.trajectory.targets_reached(play.t),
+                             time.monotonic() - play.started)
+
+    def stop(self) -> bool:
+        with self._lock:
+            if self._play is None:
+                return False
+            self._play.stopping = True
+            self._play.target_rate = 0.0
+            self._paused = False
+            return True
+
+    def pause(self) -> bool:
+        with self._lock:
+            if self._play is None or self._play.stopping:
+                return False
+            self._play.target_rate = 0.0
+            self._paused = True
+            return True
+
+    def resume(self) -> bool:
+        with self._lock:
+            if self._play is None or not self._paused:
+                return False
+            self._play.target_rate = 1.0
+            self._paused = False
+            return True
+
+    def close(self) -> None:
+        self.stop()
+        self._closed.set()
+        self._wake.set()
+        self._thread.join(2.0)
+        with self._lock:
+            if self._play is not None:
+                self._finish("stopped")
+
+    # -- the clock -----------------------------------------------------------------------
+    def _finish(self, status: str) -> None:
+        play = self._play
+        self._play, self._paused = None, False
+        self._dq = np.zeros(7)
+        play.status = status
+        play.done.set()
+
+    def _advance(self, now: float) -> None:
+        play = self._play
+        dt = (now - play.last_tick) * self.sim_speed
+        play.last_tick = now
+        step = dt / play.ramp_s if play.ramp_s > 0 else 1.0
+        if play.rate < play.target_rate:
+            play.rate = min(play.target_rate, play.rate + step)
+        elif play.rate > play.target_rate:
+            play.rate = max(play.target_rate, play.rate - step)
+        play.t = min(play.t + play.rate * dt, play.trajectory.duration_s)
+        q, dq = play.trajectory.sample(play.t)
+        self._q, self._dq = q[0], dq[0] * play.rate
+        if play.t >= play.trajectory.duration_s:
+            self._finish("completed")
+        elif play.stopping and play.rate == 0.0:
+            self._finish("stopped")
+
+    def _clock(self) -> None:
+        next_tick = time.monotonic()
+        while not self._closed.is_set():
+            now = time.monotonic()
+            with self._lock:
+                if self._play is not None:
+                    self._advance(now)
+                msg = m.JointState(seq=self.seq, names=list(ARM_JOINTS), position=self._q.copy(),
+                                   velocity=self._dq.copy(), moving=self._play is not None)
+                moving = self._play is not None
+            self.seq += 1
+            if self._publish is not None:
+                try:
+                    self._publish(msg)
+                except Exception:  # a lost sample must not stop the arm's clock
+                    log.exception("joint state publish failed")
+            period = 1.0 / (self.rate_hz if moving else self.idle_hz)
+            next_tick += period
+            delay = next_tick - time.monotonic()
+            if delay < -period:  # far behind (machine busy): do not burst to catch up
+                self.late_ticks += 1
+                next_tick = time.monotonic()
+                delay = 0.0
+            if delay > 0:
+                if self._wake.wait(delay) and not moving:
+                    next_tick = time.monotonic()  # a trajectory started: tick now
+                self._wake.clear()

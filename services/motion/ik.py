@@ -1,0 +1,379 @@
+"""Inverse kinematics of the Panda with placo: camera or TCP poses -> joint angles.
+
+One placo `solve()` is one Gauss-Newton step of a small QP (joint limits as constraints,
+finger joints and the floating base masked), so a pose is solved by iterating to
+convergence with an early exit once the frame sits well inside the tolerance, or once
+the error stops shrinking (the pose is out of reach). Each pose of a path is seeded from
+the previous reachable solution, so neighbouring targets give neighbouring joint angles;
+when the seeded solve fails it restarts from the path's seed and from a few fixed
+configurations spread over the joint ranges.
+
+Free roll: the roll about the frame's z axis (the camera's optical axis) barely matters
+for inspection, so the orientation is then a position task plus an axis-align task on z,
+and the roll that results is accepted up to `roll_tolerance_deg`; beyond it the pose is
+re-solved with the roll clamped to the tolerance.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from common.config import MotionConfig
+from common.geometry import pose7_to_matrix
+from common.robot import ARM_JOINTS, CAMERA_FRAME, TCP_FRAME, PandaModel
+
+if TYPE_CHECKING:
+    from services.motion.collision import CollisionChecker
+
+log = logging.getLogger(__name__)
+
+FRAMES = {"camera": CAMERA_FRAME, "tcp": TCP_FRAME}
+FINGER_JOINTS = ("panda_finger_joint1", "panda_finger_joint2")
+PANDA_REACH_M = 0.855  # Franka's stated reach, from the shoulder (joint 2) axis
+SHOULDER_Z_M = 0.333
+# Converge this far inside the tolerance, so a reachable pose is not marginal.
+_CONVERGE_FRACTION = 1e-3
+_STALL_ITERATIONS = 8
+_RESTART_SEEDS = 16
+_LIMIT_MARGIN = 1e-6
+
+
+class IkError(ValueError):
+    """A request the solver cannot take (bad frame, bad array shape, bad seed)."""
+
+
+@dataclass(frozen=True)
+class IkSettings:
+    position_tolerance_mm: float = 1.0
+    orientation_tolerance_deg: float = 0.5
+    roll_tolerance_deg: float = 180.0
+    max_iterations: int = 100
+    restarts: int = _RESTART_SEEDS
+
+    @classmethod
+    def from_config(cls, motion: MotionConfig) -> IkSettings:
+        return cls(position_tolerance_mm=motion.position_tolerance_mm,
+                   orientation_tolerance_deg=motion.orientation_tolerance_deg,
+                   roll_tolerance_deg=motion.roll_tolerance_deg,
+                   max_iterations=motion.max_iterations)
+
+
+@dataclass
+class IkResult:
+    """Per pose: joint angles, reachability (and why not), errors and solver steps."""
+
+    frame: str
+    free_roll: bool
+    q: np.ndarray  # (N, 7)
+    reachable: np.ndarray  # (N,) bool
+    reasons: list[str]  # "" when reachable
+    position_error_mm: np.ndarray
+    orientation_error_deg: np.ndarray  # free roll: ignoring the roll within tolerance
+    roll_deg: np.ndarray  # roll about the frame's z axis relative to the target
+    iterations: np.ndarray  # (N,) int32, solver steps including restarts
+    solve_time_s: float = 0.0
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.q)
+
+    @property
+    def success_rate(self) -> float:
+        return float(self.reachable.mean()) if len(self) else 0.0
+
+    def totals(self) -> dict[str, Any]:
+        n = len(self)
+        reached = self.reachable
+        return {
+            "poses": n,
+            "reachable": int(reached.sum()),
+            "unreachable": int(n - reached.sum()),
+            "success_rate": self.success_rate,
+            "frame": self.frame,
+            "free_roll": self.free_roll,
+            "max_position_error_mm": float(self.position_error_mm[reached].max()) if reached.any() else None,
+            "max_orientation_error_deg": float(self.orientation_error_deg[reached].max()) if reached.any() else None,
+            "iterations": int(self.iterations.sum()),
+            "solve_time_s": self.solve_time_s,
+            "poses_per_s": n / self.solve_time_s if self.solve_time_s > 0 else None,
+        }
+
+    def per_pose(self) -> list[dict[str, Any]]:
+        return [{
+            "index": i,
+            "reachable": bool(self.reachable[i]),
+            "position_error_mm": float(self.position_error_mm[i]),
+            "orientation_error_deg": float(self.orientation_error_deg[i]),
+            "roll_deg": float(self.roll_deg[i]),
+            "q": [float(v) for v in self.q[i]],
+            "iterations": int(self.iterations[i]),
+            "reason": self.reasons[i],
+        } for i in range(len(self))]
+
+
+@dataclass
+class _Attempt:
+    q: np.ndarray
+    position_error_mm: float
+    orientation_error_deg: float
+    roll_deg: float
+    iterations: int
+    reason: str = ""
+
+    @property
+    def cost(self) -> float:
+        return self.position_error_mm + self.orientation_error_deg
+
+
+def as_poses(poses: Any) -> np.ndarray:
+    """(N, 7) x y z qx qy qz qw as float64, quaternions normalised; IkError otherwise."""
+    arr = np.asarray(poses, dtype=float)
+    if arr.ndim == 1 and arr.shape[0] == 7:
+        arr = arr[None]
+    if arr.ndim != 2 or arr.shape[1] != 7:
+        raise IkError(f"poses must be N x 7 (x y z qx qy qz qw), got shape {arr.shape}")
+    if not np.isfinite(arr).all():
+        raise IkError("poses contain NaN or infinite values")
+    norms = np.linalg.norm(arr[:, 3:], axis=1)
+    bad = np.flatnonzero(norms < 1e-6)
+    if bad.size:
+        raise IkError(f"pose {int(bad[0])} has a zero quaternion")
+    arr = arr.copy()
+    arr[:, 3:] /= norms[:, None]
+    return arr
+
+
+def _roll_and_residual(R_target: np.ndarray, R: np.ndarray) -> tuple[float, float, float]:
+    """(full angle, roll about the target's z, angle left once the roll is removed), rad."""
+    R_rel = R_target.T @ R
+    cos_full = max(-1.0, min(1.0, (R_rel[0, 0] + R_rel[1, 1] + R_rel[2, 2] - 1.0) / 2.0))
+    # Swing-twist about z: the twist is the roll, the swing is the tilt of the z axis.
+    roll = math.atan2(R_rel[1, 0] - R_rel[0, 1], R_rel[0, 0] + R_rel[1, 1])
+    tilt = math.acos(max(-1.0, min(1.0, R_rel[2, 2])))
+    return math.acos(cos_full), roll, tilt
+
+
+def _rot_z(angle: float) -> np.ndarray:
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+class IkSolver:
+    """placo IK on the shared Panda model, for camera or TCP poses."""
+
+    def __init__(self, settings: IkSettings | None = None, model: PandaModel | None = None,
+                 collision: CollisionChecker | None = None) -> None:
+        import placo
+
+        self.settings = settings or IkSettings()
+        self.model = model or PandaModel()
+        self.collision = collision
+        self.robot = self.model.robot
+        self.limits = self.model.limits
+        self._offsets = np.array([self.robot.get_joint_offset(n) for n in ARM_JOINTS])
+        self._frame_solvers: dict[str, Any] = {}
+        self._roll_solvers: dict[str, Any] = {}
+        self._placo = placo
+        rng = np.random.default_rng(0)
+        span = self.limits.upper - self.limits.lower
+        centre = (self.limits.upper + self.limits.lower) / 2.0
+        # Fixed restart seeds in the middle 60 % of each range, away from the limits.
+        self._restart_seeds = centre + (rng.random((self.settings.restarts, 7)) - 0.5) * 0.6 * span
+
+    # -- solvers -----------------------------------------------------------------------
+    def _new_solver(self) -> Any:
+        solver = self._placo.KinematicsSolver(self.robot)
+        solver.mask_fbase(True)
+        solver.enable_joint_limits(True)
+        for name in FINGER_JOINTS:
+            solver.mask_dof(name)
+        return solver
+
+    def _frame_solver(self, frame: str) -> tuple[Any, Any]:
+        if frame not in self._frame_solvers:
+            solver = self._new_solver()
+            task = solver.add_frame_task(frame, np.eye(4))
+            task.configure(f"{frame}_pose", "soft", 1.0, 1.0)
+            self._frame_solvers[frame] = (solver, task)
+        return self._frame_solvers[frame]
+
+    def _roll_solver(self, frame: str) -> tuple[Any, Any, Any]:
+        if frame not in self._roll_solvers:
+            solver = self._new_solver()
+            position = solver.add_position_task(frame, np.zeros(3))
+            position.configure(f"{frame}_position", "soft", 1.0)
+            axis = solver.add_axisalign_task(frame, np.array([0.0, 0.0, 1.0]),
+                                             np.array([0.0, 0.0, 1.0]))
+            axis.configure(f"{frame}_axis", "soft", 1.0)
+            self._roll_solvers[frame] = (solver, position, axis)
+        return self._roll_solvers[frame]
+
+    # -- state -------------------------------------------------------------------------
+    def _set_q(self, q: np.ndarray) -> None:
+        full = self.robot.state.q.copy()
+        full[self._offsets] = q
+        self.robot.state.q = full
+        self.robot.update_kinematics()
+
+    def _q(self) -> np.ndarray:
+        return self.robot.state.q[self._offsets].copy()
+
+    def check_seed(self, q_seed: Any) -> np.ndarray:
+        q = np.asarray(q_seed, dtype=float)
+        if q.shape != (7,) or not np.isfinite(q).all():
+            raise IkError(f"q_seed must be 7 finite joint angles, got shape {q.shape}")
+        return np.clip(q, self.limits.lower, self.limits.upper)
+
+    # -- one pose ----------------------------------------------------------------------
+    def _iterate(self, solver: Any, frame: str, T_target: np.ndarray, free_roll: bool,
+                 budget: int) -> tuple[int, float, float, float]:
+        """Step until converged or stalled: (steps, position m, orientation rad, roll rad)."""
+        s = self.settings
+        pos_goal = s.position_tolerance_mm * 1e-3 * _CONVERGE_FRACTION
+        ang_goal = math.radians(s.orientation_tolerance_deg) * _CONVERGE_FRACTION
+        p_t, R_t = T_target[:3, 3], T_target[:3, :3]
+        best, stalled = math.inf, 0
+        steps, pos, ang, roll = 0, math.inf, math.inf, 0.0
+        while steps < budget:
+            solver.solve(True)
+            self.robot.update_kinematics()
+            steps += 1
+            T = self.robot.get_T_world_frame(frame)
+            pos = math.dist(T[:3, 3], p_t)
+            full, roll, tilt = _roll_and_residual(R_t, T[:3, :3])
+            ang = tilt if free_roll else full
+            if pos < pos_goal and ang < ang_goal:
+                break
+            err = pos + ang * 0.1  # 0.1 m per rad: both terms matter at tolerance scale
+            if err < best * (1.0 - 1e-3):
+                best, stalled = err, 0
+            else:
+                stalled += 1
+                if stalled >= _STALL_ITERATIONS:
+                    break
+        return steps, pos, ang, roll
+
+    def _solve_one(self, frame: str, T_target: np.ndarray, q_start: np.ndarray,
+                   free_roll: bool) -> _Attempt:
+        s = self.settings
+        self._set_q(q_start)
+        if free_roll:
+            solver, position, axis = self._roll_solver(frame)
+            position.target_world = T_target[:3, 3]
+            axis.targetAxis_world = T_target[:3, 2]
+            steps, pos, tilt, roll = self._iterate(solver, frame, T_target, True,
+                                                   s.max_iterations)
+            limit = math.radians(s.roll_tolerance_deg)
+            if abs(roll) <= limit:
+                return self._attempt(steps, pos, tilt, roll)
+            # The free solution rolled too far: pin the roll at the nearest allowed value.
+            T_clamped = T_target.copy()
+            T_clamped[:3, :3] = T_target[:3, :3] @ _rot_z(math.copysign(limit, roll))
+            solver, task = self._frame_solver(frame)
+            task.T_world_frame = T_clamped
+            more, pos, _, _ = self._iterate(solver, frame, T_clamped, False, s.max_iterations)
+            T = self.robot.get_T_world_frame(frame)
+            _, roll, tilt = _roll_and_residual(T_target[:3, :3], T[:3, :3])
+            excess = max(0.0, abs(roll) - limit)
+            return self._attempt(steps + more, pos, math.hypot(tilt, excess), roll)
+        solver, task = self._frame_solver(frame)
+        task.T_world_frame = T_target
+        steps, pos, ang, roll = self._iterate(solver, frame, T_target, False, s.max_iterations)
+        return self._attempt(steps, pos, ang, roll)
+
+    def _attempt(self, steps: int, pos_m: float, ang_rad: float, roll_rad: float) -> _Attempt:
+        return _Attempt(self._q(), pos_m * 1e3, math.degrees(ang_rad), math.degrees(roll_rad),
+                        steps)
+
+    def _judge(self, attempt: _Attempt) -> str:
+        """Why an attempt is not a valid solution, or "" when it is."""
+        s = self.settings
+        if attempt.position_error_mm > s.position_tolerance_mm:
+            return (f"position error {attempt.position_error_mm:.1f} mm > "
+                    f"{s.position_tolerance_mm:g} mm")
+        if attempt.orientation_error_deg > s.orientation_tolerance_deg:
+            return (f"orientation error {attempt.orientation_error_deg:.2f} deg > "
+                    f"{s.orientation_tolerance_deg:g} deg")
+        low = attempt.q < self.limits.lower - _LIMIT_MARGIN
+        high = attempt.q > self.limits.upper + _LIMIT_MARGIN
+        if low.any() or high.any():
+            j = int(np.flatnonzero(low | high)[0])
+            return f"joint limit: {ARM_JOINTS[j]} at {attempt.q[j]:.4f} rad"
+        if self.collision is not None:
+            return self.collision.reason(attempt.q)
+        return ""
+
+    def solve_pose(self, pose: Any, frame: str = "camera", q_seed: Any = None,
+                   free_roll: bool = False) -> IkResult:
+        """One pose; see `solve_path`."""
+        return self.solve_path(as_poses(pose), frame, q_seed, free_roll)
+
+    def solve_path(self, poses: Any, frame: str = "camera", q_seed: Any = None,
+                   free_roll: bool = False) -> IkResult:
+        """Solve (N, 7) world poses of `frame` ("camera" or "tcp"), each seeded from the
+        previous reachable solution (the first from `q_seed`, default the model's q)."""
+        if frame not in FRAMES:
+            raise IkError(f"frame must be one of {', '.join(FRAMES)}, got {frame!r}")
+        poses = as_poses(poses)
+        link = FRAMES[frame]
+        seed = self.check_seed(self.model.q() if q_seed is None else q_seed)
+        targets = pose7_to_matrix(poses)
+        n = len(poses)
+        q = np.zeros((n, 7))
+        reachable = np.zeros(n, dtype=bool)
+        reasons = [""] * n
+        pos_err, ang_err, roll = np.zeros(n), np.zeros(n), np.zeros(n)
+        iterations = np.zeros(n, dtype=np.int32)
+        t0 = time.perf_counter()
+        collision_s = 0.0
+        previous = seed
+        for i in range(n):
+            starts = [previous]
+            if not np.array_equal(previous, seed):
+                starts.append(seed)
+            starts.extend(self._restart_seeds)
+            best: _Attempt | None = None
+            steps = 0
+            for start in starts:
+                attempt = self._solve_one(link, targets[i], start, free_roll)
+                steps += attempt.iterations
+                tc = time.perf_counter()
+                attempt.reason = self._judge(attempt)
+                collision_s += time.perf_counter() - tc
+                if not attempt.reason:
+                    best = attempt
+                    break
+                if best is None or attempt.cost < best.cost:
+                    best = attempt
+            q[i] = best.q
+            pos_err[i], ang_err[i], roll[i] = (best.position_error_mm,
+                                               best.orientation_error_deg, best.roll_deg)
+            iterations[i] = steps
+            if best.reason:
+                reasons[i] = self._explain(poses[i], frame, best.reason)
+            else:
+                reachable[i] = True
+                previous = best.q
+        elapsed = time.perf_counter() - t0
+        log.debug("IK %d %s poses (free roll %s): %d reachable in %.1f ms", n, frame,
+                  free_roll, reachable.sum(), elapsed * 1e3)
+        return IkResult(frame, free_roll, q, reachable, reasons, pos_err, ang_err, roll,
+                        iterations, elapsed,
+                        {"ik": (elapsed - collision_s) * 1e3, "checks": collision_s * 1e3})
+
+    @staticmethod
+    def _explain(pose: np.ndarray, frame: str, reason: str) -> str:
+        shoulder = np.array([0.0, 0.0, SHOULDER_Z_M])
+        distance = float(np.linalg.norm(pose[:3] - shoulder))
+        if distance > PANDA_REACH_M and reason.startswith("position"):
+            return (f"out of reach: {frame} target {distance:.2f} m from the shoulder "
+                    f"(Panda reach {PANDA_REACH_M} m); {reason}")
+        if reason.startswith(("position", "orientation")):
+            return f"no IK solution: {reason}"
+        return reason
