@@ -1,0 +1,12 @@
+description: >-
+  A suction roll seen from inside: the robot stands inside a hollow cylinder (inner
+  radius 0.6 m, axis along x) and inspects its inner wall below the hand.
+objects:
+  - name: suction_roll
+    primitive: suction_roll
+    inner_radius: 0.60
+    wall: 0.03
+    length: 1.6
+    pose: [0.3, 0.0, 0.35, 0, 0, 0]
+ground: false
+start_pose: down_med

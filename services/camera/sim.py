@@ -1,0 +1,292 @@
+"""The simulated eye-in-hand D435: ray casting a scene with open3d, plus the noise model.
+
+Depth is aligned to colour, so both images come from the colour optical frame
+(`common.robot.CAMERA_FRAME`), posed by Panda forward kinematics. Rays are precomputed in
+the camera frame with unit z, so a hit distance is directly the pixel's depth. The hand
+and link7 are rigid with the camera: their occlusion is cast once at start-up. Links 0..6
+move relative to the camera; they are cast only on frames where their bounding sphere
+meets the view frustum. A RaycastingScene is not thread-safe: one SimulatedCamera is used
+by one thread at a time.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import open3d as o3d
+
+from common.config import CameraConfig, ConfigError, NoiseConfig, build, to_dict
+from common.messages import CameraInfo, RgbdFrame
+from common.robot import CAMERA_FRAME, T_HAND_CAMERA, PandaModel, collision_meshes
+from common.scene import Scene
+from services.camera.noise import NoiseModel, NoiseReport
+
+DEPTH_SCALE = 0.001  # metres per depth unit: uint16 millimetres
+INVALID_ID = o3d.t.geometry.RaycastingScene.INVALID_ID
+RIGID_LINKS = ("panda_link7", "panda_hand")  # fixed to the camera through the flange
+ROBOT_COLOR = (0.92, 0.92, 0.92)
+AMBIENT = 0.25
+BACKGROUND = np.array([18, 18, 24], dtype=np.uint8)
+
+
+def intrinsics(width: int, height: int, hfov_deg: float) -> np.ndarray:
+    """Pinhole K with square pixels and the principal point at the image centre."""
+    fx = (width / 2.0) / math.tan(math.radians(hfov_deg) / 2.0)
+    return np.array([[fx, 0.0, (width - 1) / 2.0], [0.0, fx, (height - 1) / 2.0],
+                     [0.0, 0.0, 1.0]])
+
+
+def camera_rays(K: np.ndarray, width: int, height: int) -> np.ndarray:
+    """(H*W, 3) float32 ray directions in the camera frame with z = 1 (row-major pixels)."""
+    v, u = np.mgrid[0:height, 0:width]
+    dirs = np.empty((height * width, 3), dtype=np.float32)
+    dirs[:, 0] = ((u - K[0, 2]) / K[0, 0]).ravel()
+    dirs[:, 1] = ((v - K[1, 2]) / K[1, 1]).ravel()
+    dirs[:, 2] = 1.0
+    return dirs
+
+
+def noise_config(camera: CameraConfig, overrides: dict) -> NoiseConfig:
+    """The camera's noise settings with a scene's overrides applied (and range-checked)."""
+    if not overrides:
+        return camera.noise
+    merged = {**to_dict(camera.noise), **overrides}
+    try:
+        return build(NoiseConfig, merged, "camera.noise")
+    except ConfigError as exc:
+        raise ValueError(f"scene noise overrides: {exc}") from None
+
+
+@dataclass
+class _Link:
+    name: str
+    raycast: o3d.t.geometry.RaycastingScene  # the link's collision mesh, in its frame
+    centre: np.ndarray  # bounding sphere in the link frame
+    radius: float
+
+
+@dataclass
+class RenderStats:
+    """Timings (ms) and counts of the last frame."""
+
+    cast_ms: float = 0.0
+    links_ms: float = 0.0
+    shade_ms: float = 0.0
+    noise_ms: float = 0.0
+    total_ms: float = 0.0
+    links_cast: list[str] = field(default_factory=list)
+    noise: NoiseReport = field(default_factory=NoiseReport)
+
+
+class SimulatedCamera:
+    """Renders RgbdFrames of a scene from a Panda joint state or a camera pose."""
+
+    model_name = "Intel RealSense D435 (simulated)"
+
+    def __init__(self, scene: Scene, camera: CameraConfig, occlude_robot: bool = True,
+                 nthreads: int = 0):
+        self.scene = scene
+        self.camera = camera
+        self.width, self.height = camera.width, camera.height
+        self.K = intrinsics(self.width, self.height, camera.hfov_deg)
+        self.nthreads = nthreads
+        self.occlude_robot = occlude_robot
+        self.noise = NoiseModel(noise_config(camera, scene.noise), self.width, self.height,
+                                float(self.K[0, 0]))
+        self.stats = RenderStats()
+        self._dirs = camera_rays(self.K, self.width, self.height)
+        self._dir_norm = np.linalg.norm(self._dirs, axis=1)
+        self._rays = np.empty((self.width * self.height, 6), dtype=np.float32)
+        self._raycast = o3d.t.geometry.RaycastingScene()
+        colors = []
+        for obj in scene.objects:
+            self._raycast.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(obj.mesh))
+            colors.append(obj.color)
+        self._albedo = np.array(colors + [ROBOT_COLOR], dtype=np.float32)
+        self._robot_id = len(colors)
+        half_h = math.atan(self.width / 2 / self.K[0, 0])
+        half_v = math.atan(self.height / 2 / self.K[1, 1])
+        # frustum side planes as unit normals (camera frame): outside when n . p > 0
+        self._planes = np.array([[math.cos(half_h), 0, -math.sin(half_h)],
+                                 [-math.cos(half_h), 0, -math.sin(half_h)],
+                                 [0, math.cos(half_v), -math.sin(half_v)],
+                                 [0, -math.cos(half_v), -math.sin(half_v)]])
+        self._model: PandaModel | None = None
+        self._links: list[_Link] = []
+        self._hand_t = None
+        self._hand_cos = None
+        if occlude_robot:
+            self._load_robot()
+
+    # ----------------------------------------------------------------------------------
+    def _load_robot(self) -> None:
+        rigid: list[o3d.geometry.TriangleMesh] = []
+        T_camera_hand = np.linalg.inv(T_HAND_CAMERA)
+        # link7 in the hand frame: the flange offset and the hand's -45 deg about z
+        model = self.panda()
+        model.set_q(np.zeros(7))
+        T_hand_world = np.linalg.inv(model.T_world("panda_hand"))
+        for lm in collision_meshes():
+            mesh = o3d.io.read_triangle_mesh(str(lm.path))
+            mesh.transform(lm.T_link_mesh)
+            if lm.link in RIGID_LINKS:
+                T_hand_link = T_hand_world @ model.T_world(lm.link)
+                rigid.append(mesh.transform(T_camera_hand @ T_hand_link))
+                continue
+            v = np.asarray(mesh.vertices)
+            centre = (v.min(0) + v.max(0)) / 2
+            raycast = o3d.t.geometry.RaycastingScene()
+            raycast.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+            self._links.append(_Link(lm.link, raycast, centre,
+                                     float(np.linalg.norm(v - centre, axis=1).max())))
+        # The rigid part sees the same rays every frame: cast once, in the camera frame.
+        hand = o3d.t.geometry.RaycastingScene()
+        for mesh in rigid:
+            hand.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+        rays = np.concatenate([np.zeros_like(self._dirs), self._dirs], axis=1)
+        ans = hand.cast_rays(o3d.core.Tensor.from_numpy(rays))
+        t = ans["t_hit"].numpy().copy()
+        n = ans["primitive_normals"].numpy()
+        self._hand_t = t
+        self._hand_cos = np.abs(np.einsum("ij,ij->i", n, self._dirs)) / self._dir_norm
+
+    def panda(self) -> PandaModel:
+        if self._model is None:
+            self._model = PandaModel()
+        return self._model
+
+    def info(self) -> CameraInfo:
+        c = self.camera
+        return CameraInfo(camera_id=c.camera_id, model=self.model_name, width=self.width,
+                          height=self.height, K=self.K, depth_scale=DEPTH_SCALE, fps=c.fps,
+                          depth_min_m=c.depth_min_m, depth_max_m=c.depth_max_m,
+                          T_hand_camera=T_HAND_CAMERA)
+
+    def camera_pose(self, q: np.ndarray) -> np.ndarray:
+        return self.panda().fk(np.asarray(q, dtype=float), CAMERA_FRAME)
+
+    def render(self, q: np.ndarray, seq: int = 0, stamp: float | None = None) -> RgbdFrame:
+        """The frame seen with the arm at joint positions `q` (7 values, rad)."""
+        q = np.asarray(q, dtype=float)
+        if q.shape != (7,) or not np.isfinite(q).all():
+            raise ValueError(f"q: expected 7 finite joint positions, got shape {q.shape}")
+        return self.render_at(self.camera_pose(q), seq=seq, stamp=stamp, q=q)
+
+    def render_at(self, T_world_camera: np.ndarray, seq: int = 0, stamp: float | None = None,
+                  q: np.ndarray | None = None) -> RgbdFrame:
+        """The frame seen from camera pose `T_world_camera`; with `q`, the arm's links
+        (not only the hand) occlude too."""
+        t0 = time.perf_counter()
+        stamp = time.time() if stamp is None else float(stamp)
+        T = np.asarray(T_world_camera, dtype=float)
+        if T.shape != (4, 4) or not np.isfinite(T).all():
+            raise ValueError(f"T_world_camera: expected a finite 4x4 matrix, got {T.shape}")
+        R = T[:3, :3].astype(np.float32)
+        rays = self._rays
+        rays[:, :3] = T[:3, 3]
+        rays[:, 3:] = self._dirs @ R.T
+        ans = self._raycast.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=self.nthreads)
+        t = ans["t_hit"].numpy()
+        gid = ans["geometry_ids"].numpy()
+        normals = ans["primitive_normals"].numpy()
+        t1 = time.perf_counter()
+        # cos of the incidence angle; dirs rotate rigidly so their norm is precomputed
+        cos = np.abs(np.einsum("ij,ij->i", normals, rays[:, 3:])) / self._dir_norm
+        albedo_idx = np.where(gid == INVALID_ID, -1, gid).astype(np.int64)
+        links_cast: list[str] = []
+        if self.occlude_robot:
+            closer = self._hand_t < t
+            t = np.where(closer, self._hand_t, t)
+            cos = np.where(closer, self._hand_cos, cos)
+            albedo_idx[closer] = self._robot_id
+            if q is not None:
+                links_cast = self._occlude_links(T, q, t, cos, albedo_idx)
+        t2 = time.perf_counter()
+        c = self.camera
+        hit = np.isfinite(t) & (t >= c.depth_min_m) & (t <= c.depth_max_m)
+        depth_m = np.where(hit, t, 0.0).astype(np.float32).reshape(self.height, self.width)
+        color = self._shade(albedo_idx, cos, np.isfinite(t), stamp)
+        t3 = time.perf_counter()
+        noisy, report = self.noise.apply(depth_m, cos.reshape(self.height, self.width), stamp)
+        depth = np.round(noisy * (1.0 / DEPTH_SCALE)).astype(np.uint16)
+        t4 = time.perf_counter()
+        self.stats = RenderStats(cast_ms=(t1 - t0) * 1e3, links_ms=(t2 - t1) * 1e3,
+                                 shade_ms=(t3 - t2) * 1e3, noise_ms=(t4 - t3) * 1e3,
+                                 total_ms=(t4 - t0) * 1e3, links_cast=links_cast, noise=report)
+        return RgbdFrame(camera_id=c.camera_id, seq=seq, stamp=stamp, width=self.width,
+                         height=self.height, K=self.K, depth=depth, depth_scale=DEPTH_SCALE,
+                         color=color, T_world_camera=T)
+
+    def _occlude_links(self, T_world_camera: np.ndarray, q: np.ndarray, t: np.ndarray,
+                       cos: np.ndarray, albedo_idx: np.ndarray) -> list[str]:
+        """Cast the moving links whose bounding sphere meets the view, each in its own
+        frame and only over the pixels its sphere can cover; merge into t/cos in place."""
+        model = self.panda()
+        model.set_q(q)
+        T_camera_world = np.linalg.inv(T_world_camera)
+        cast = []
+        for link in self._links:
+            T_camera_link = T_camera_world @ model.T_world(link.name)
+            centre = T_camera_link[:3, :3] @ link.centre + T_camera_link[:3, 3]
+            if centre[2] + link.radius < self.camera.depth_min_m:
+                continue
+            if (self._planes @ centre > link.radius).any():
+                continue
+            pixels = self._sphere_pixels(centre, link.radius)
+            if pixels.size == 0:
+                continue
+            T_link_camera = np.linalg.inv(T_camera_link).astype(np.float32)
+            dirs = self._dirs[pixels]
+            rays = np.empty((len(pixels), 6), dtype=np.float32)
+            rays[:, :3] = T_link_camera[:3, 3]
+            rays[:, 3:] = dirs @ T_link_camera[:3, :3].T
+            ans = link.raycast.cast_rays(o3d.core.Tensor.from_numpy(rays),
+                                         nthreads=self.nthreads)
+            lt = ans["t_hit"].numpy()
+            closer = lt < t[pixels]
+            hit = pixels[closer]
+            t[hit] = lt[closer]
+            n = ans["primitive_normals"].numpy()[closer]
+            cos[hit] = np.abs(np.einsum("ij,ij->i", n, rays[closer, 3:])) / self._dir_norm[hit]
+            albedo_idx[hit] = self._robot_id
+            cast.append(link.name)
+        return cast
+
+    def _sphere_pixels(self, centre: np.ndarray, radius: float) -> np.ndarray:
+        """Flat indices of the pixels whose rays can meet a sphere (camera frame)."""
+        distance = float(np.linalg.norm(centre))
+        full = np.arange(self.width * self.height)
+        if distance <= radius or centre[2] <= 0:
+            return full
+        alpha = math.asin(radius / distance)
+        bounds = []
+        for axis, f, c, size in ((0, self.K[0, 0], self.K[0, 2], self.width),
+                                 (1, self.K[1, 1], self.K[1, 2], self.height)):
+            angle = math.atan2(centre[axis], centre[2])
+            lo, hi = angle - alpha, angle + alpha
+            if lo <= -math.pi / 2 or hi >= math.pi / 2:
+                bounds.append((0, size))
+                continue
+            bounds.append((max(0, int(math.floor(f * math.tan(lo) + c))),
+                           min(size, int(math.ceil(f * math.tan(hi) + c)) + 1)))
+        (u0, u1), (v0, v1) = bounds
+        if u0 >= u1 or v0 >= v1:
+            return full[:0]
+        v, u = np.mgrid[v0:v1, u0:u1]
+        return (v * self.width + u).ravel()
+
+    def _shade(self, albedo_idx: np.ndarray, cos: np.ndarray, hit: np.ndarray,
+               stamp: float) -> np.ndarray:
+        """Lambertian shading under a headlight: edges and slopes show as brightness steps."""
+        light = np.float32(AMBIENT) + np.float32(1.0 - AMBIENT) * cos.astype(np.float32)
+        rgb = self._albedo[albedo_idx] * light[:, None]
+        rgb = rgb.reshape(self.height, self.width, 3)
+        if self.noise.is_lit(stamp):
+            lit = self.noise.lit
+            rgb[lit] = np.minimum(rgb[lit] * 1.6 + 0.15, 1.0)
+        out = (rgb * 255.0).astype(np.uint8)
+        out[~hit.reshape(self.height, self.width)] = BACKGROUND
+        return out
