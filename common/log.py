@@ -16,4 +16,10 @@ def setup_logging(name: str, level: str | None = None) -> logging.Logger:
         stream=sys.stderr,
         force=True,
     )
-    return logging.getLogger(name)
+    logger = logging.getLogger(name)
+
+    def _log_uncaught(kind, value, tb):  # so a crash is in the prefixed log, not bare stderr
+        logger.critical("uncaught %s: %s", kind.__name__, value, exc_info=(kind, value, tb))
+
+    sys.excepthook = _log_uncaught
+    return logger

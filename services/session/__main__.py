@@ -1,0 +1,3 @@
+from services.session.service import main
+
+raise SystemExit(main())

@@ -1,0 +1,156 @@
+"""`surfpath inspect`: drive an inspection session on running services from the terminal.
+
+Where the original asked in a GUI, the terminal asks: the choices with their sizes and
+a default (Enter takes it), unless the answer is on the command line (`--clusters`) or
+`--yes` takes the defaults.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import threading
+import time
+import uuid
+from typing import Any, Callable
+
+from common import messages as m
+from common.bus import Bus
+from common.config import ConfigError, add_config_args, config_from_args
+from common.log import setup_logging
+
+
+def add_session_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--mode", help="profile mode: centre-x, centre-y, multi-x, multi-y, "
+                        "specific-x:I,J, specific-y:I,J, auto (default: pipeline.profile_mode)")
+    parser.add_argument("--samples", type=int, help="frames per capture (default: pipeline.samples)")
+    parser.add_argument("--start-pose", help="named start pose (default: session.start_pose)")
+    parser.add_argument("--clusters", help="object cluster ids, e.g. 0,2 (default: ask, or the "
+                        "centred cluster with --yes)")
+    parser.add_argument("--auto", type=int, metavar="N", help="auto mode: N iterations, stitched")
+    parser.add_argument("--no-execute", action="store_true", help="plan and check only")
+    parser.add_argument("--yes", action="store_true", help="take every default, ask nothing")
+
+
+def session_args(args: argparse.Namespace) -> dict[str, Any]:
+    out: dict[str, Any] = {"yes": bool(args.yes), "execute": not args.no_execute}
+    for name in ("mode", "samples", "start_pose"):
+        if getattr(args, name, None) is not None:
+            out[name] = getattr(args, name)
+    if args.clusters:
+        try:
+            out["cluster_ids"] = [int(x) for x in args.clusters.split(",")]
+        except ValueError:
+            raise ValueError(f"--clusters {args.clusters!r} is not a list of ids like 0,2") from None
+    if args.auto:
+        out["iterations"] = args.auto
+    return out
+
+
+def _prompt(status: m.SessionStatus) -> Any:
+    out = status.outcome
+    print(f"\n{out.get('question', status.message)}")
+    for choice in out.get("choices", []):
+        details = ", ".join(f"{k} {v}" for k, v in choice.items() if k != "id")
+        print(f"  [{choice['id']}] {details}")
+    default = out.get("default")
+    text = input(f"choice (Enter for {default}): ").strip()
+    if not text:
+        return default
+    if isinstance(default, list):
+        return [int(x) for x in text.replace(" ", "").split(",")]
+    return text
+
+
+def run_session(bus: Bus, command: str, args: dict[str, Any], timeout: float,
+                echo: Callable[[str], None] = print,
+                prompt: Callable[[m.SessionStatus], Any] = _prompt) -> m.SessionStatus:
+    """Send one session command and follow its statuses to the end (done or failed)."""
+    request_id = uuid.uuid4().hex[:12]
+    statuses: list[m.SessionStatus] = []
+    cond = threading.Condition()
+
+    def on_status(msg: m.SessionStatus) -> None:
+        if msg.request_id == request_id:
+            with cond:
+                statuses.append(msg)
+                cond.notify_all()
+
+    bus.subscribe(bus.keys.session_status, m.SessionStatus, on_status, queue_size=256)
+    commands = bus.publisher(bus.keys.session_command, m.SessionCommand)
+    missing = bus.wait_for_services(["session"], timeout=15)
+    if missing:
+        raise RuntimeError("the session service is not running (start it with surfpath up)")
+    time.sleep(0.3)  # let the session's subscription match ours
+    commands.put(m.SessionCommand(request_id=request_id, command=command, args=args))
+    seen = 0
+    deadline = time.monotonic() + timeout
+    while True:
+        with cond:
+            cond.wait_for(lambda: len(statuses) > seen, timeout=0.5)
+            new, seen = statuses[seen:], len(statuses)
+        for status in new:
+            if status.state == "waiting":
+                answer = prompt(status)
+                commands.put(m.SessionCommand(request_id=request_id, command="answer",
+                                              args={"step": status.step, "value": answer}))
+                deadline = time.monotonic() + timeout
+                continue
+            echo(f"[{status.step:<10}] {status.message}")
+            if status.state in ("done", "failed"):
+                return status
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"no session progress within {timeout:.0f} s")
+        if "session" not in bus.alive_services(timeout=0.3):
+            raise RuntimeError("the session service stopped during the session")
+
+
+def print_summary(summary: dict[str, Any], echo: Callable[[str], None] = print) -> None:
+    rows = [("frames", "frames"), ("points", "points in cloud"), ("clusters", "clusters"),
+            ("profiles", "profiles"), ("profile_points", "profile points"),
+            ("targets", "targets"), ("reachable", "reachable"), ("unreachable", "unreachable"),
+            ("executed_targets", "executed"), ("path_length_m", "path length (m)"),
+            ("cycle_time_s", "cycle time (s)"), ("max_joint_jump_rad", "largest joint jump (rad)"),
+            ("saved_path", "saved path")]
+    echo("\nsummary")
+    for key, label in rows:
+        if key in summary:
+            echo(f"  {label:<26} {summary[key]}")
+    for stage, ms in summary.get("timings_ms", {}).items():
+        echo(f"  {'time ' + stage + ' (ms)':<26} {ms}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="surfpath inspect", description=__doc__.splitlines()[0])
+    add_config_args(parser)
+    add_session_args(parser)
+    parser.add_argument("--replay", metavar="PATH_FILE", help="execute a saved path instead")
+    parser.add_argument("--offset", nargs=3, type=float, default=[0.0, 0.0, 0.0],
+                        metavar=("X", "Y", "Z"), help="shift a replayed path (m)")
+    parser.add_argument("--json", metavar="OUT", help="write the summary as JSON")
+    parser.add_argument("--timeout", type=float, default=120.0, help="seconds without progress")
+    args = parser.parse_args(argv)
+    setup_logging("inspect", "WARNING")
+    try:
+        config = config_from_args(args)
+        payload = session_args(args)
+    except (ConfigError, ValueError) as exc:
+        print(f"surfpath inspect: {exc}", file=sys.stderr)
+        return 2
+    command = "inspect"
+    if args.replay:
+        command = "replay"
+        payload.update(path=args.replay, offset=args.offset)
+    with Bus(config, f"inspect-{uuid.uuid4().hex[:6]}") as bus:
+        try:
+            final = run_session(bus, command, payload, args.timeout)
+        except (RuntimeError, TimeoutError) as exc:
+            print(f"surfpath inspect: {exc}", file=sys.stderr)
+            return 1
+    summary = final.outcome.get("summary", {})
+    print_summary(summary)
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump({"state": final.state, "summary": summary, **final.outcome}, fh, indent=2)
+    return 0 if final.state == "done" else 1

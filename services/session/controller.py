@@ -1,0 +1,357 @@
+"""The inspection session: the original's notebook flow as steps over the bus.
+
+Manual mode: start pose -> capture s frames -> clusters (choose) -> profiles -> targets
+-> IK check -> preview (confirm) -> execute -> save. Auto mode repeats capture to execute
+for N iterations along the object; the targets service stitches the iterations into one
+path. Every step publishes a SessionStatus, so the recording holds the whole session.
+
+A step waits for its result by request id. It fails at once on an ErrorReport for that
+request, fails naming the service when the service's liveliness token is gone for
+longer than `LOST_SERVICE_S` (it is re-asked if the service comes back, e.g. restarted
+by the process manager), and fails naming the service when no answer comes in time.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from common import messages as m
+from common.bus import Bus, BusError
+from common.config import Config
+
+log = logging.getLogger(__name__)
+
+LOST_SERVICE_S = 6.0
+
+
+class StepFailed(RuntimeError):
+    def __init__(self, step: str, service: str, reason: str):
+        self.step, self.service, self.reason = step, service, reason
+        super().__init__(f"{step}: {service}: {reason}")
+
+
+class Cancelled(RuntimeError):
+    pass
+
+
+@dataclass
+class Inbox:
+    """Results from the bus, kept by (type, request id) until a step takes them."""
+
+    bus: Bus
+    _items: dict[tuple[str, str], m.Message] = field(default_factory=dict)
+    _errors: dict[str, m.ErrorReport] = field(default_factory=dict)
+    _cond: threading.Condition = field(default_factory=threading.Condition)
+
+    def __post_init__(self) -> None:
+        k = self.bus.keys
+        for key, cls in ((k.cloud, m.PointCloud), (k.clusters, m.Clusters),
+                         (k.profiles, m.Profiles), (k.targets, m.InspectionTargets),
+                         (k.motion_result, m.MotionResult)):
+            self.bus.subscribe(key, cls, self._put, queue_size=256)
+        self.bus.subscribe(k.error, m.ErrorReport, self._put_error, queue_size=256)
+
+    def _put(self, msg: m.Message) -> None:
+        with self._cond:
+            self._items[(msg.TYPE, msg.request_id)] = msg
+            self._cond.notify_all()
+
+    def _put_error(self, msg: m.ErrorReport) -> None:
+        if msg.request_id:
+            with self._cond:
+                self._errors[msg.request_id] = msg
+                self._cond.notify_all()
+
+    def take(self, cls: type[m.Message], request_id: str) -> m.Message | None:
+        with self._cond:
+            return self._items.pop((cls.TYPE, request_id), None)
+
+    def error(self, request_id: str) -> m.ErrorReport | None:
+        with self._cond:
+            return self._errors.pop(request_id, None)
+
+    def wait(self, timeout: float) -> None:
+        with self._cond:
+            self._cond.wait(timeout)
+
+
+Asker = Callable[[str, str, list[dict[str, Any]], Any], Any]
+
+
+class InspectionSession:
+    """One inspection, run step by step; `status` receives every SessionStatus."""
+
+    def __init__(self, bus: Bus, config: Config, inbox: Inbox, request_id: str,
+                 status: Callable[[m.SessionStatus], None], ask: Asker,
+                 cancelled: threading.Event):
+        self.bus, self.config, self.inbox = bus, config, inbox
+        self.request_id = request_id
+        self._status, self._ask, self._cancelled = status, ask, cancelled
+        self.summary: dict[str, Any] = {"timings_ms": {}}
+        k = bus.keys
+        self._capture = bus.publisher(k.capture, m.CaptureRequest)
+        self._profile = bus.publisher(k.profile_request, m.ProfileRequest)
+        self._motion = bus.publisher(k.motion_command, m.MotionCommand)
+
+    # -- plumbing -------------------------------------------------------------------
+
+    def report(self, step: str, message: str, progress: float, state: str = "running",
+               **outcome: Any) -> None:
+        log.info("[%s] %s", step, message)
+        self._status(m.SessionStatus(request_id=self.request_id, state=state, step=step,
+                                     message=message, progress=progress, outcome=outcome))
+
+    def _await(self, step: str, service: str, cls: type[m.Message], request_id: str,
+               send: Callable[[], None]) -> Any:
+        """Send, then wait for the result; re-send once the service is back after a loss."""
+        send()
+        deadline = time.monotonic() + self.config.session.step_timeout_s
+        lost_since: float | None = None
+        next_check = time.monotonic() + 0.5
+        while True:
+            if self._cancelled.is_set():
+                raise Cancelled(step)
+            msg = self.inbox.take(cls, request_id)
+            if msg is not None:
+                return msg
+            err = self.inbox.error(request_id)
+            if err is not None:
+                raise StepFailed(step, err.service, err.reason)
+            now = time.monotonic()
+            if now >= next_check:
+                next_check = now + 0.5
+                alive = service in self.bus.alive_services(timeout=0.3)
+                if not alive and lost_since is None:
+                    lost_since = now
+                    log.warning("[%s] %s is not alive; waiting for it to come back", step, service)
+                elif alive and lost_since is not None:
+                    log.warning("[%s] %s is back; asking again", step, service)
+                    lost_since = None
+                    deadline = now + self.config.session.step_timeout_s
+                    send()
+                if lost_since is not None and now - lost_since > LOST_SERVICE_S:
+                    raise StepFailed(step, service, f"service {service} is not running "
+                                     f"(gone for {now - lost_since:.0f} s)")
+            if now > deadline:
+                raise StepFailed(step, service, f"no answer from {service} within "
+                                 f"{self.config.session.step_timeout_s:.0f} s")
+            self.inbox.wait(0.05)
+
+    def _timed(self, name: str, t0: float) -> float:
+        ms = (time.perf_counter() - t0) * 1e3
+        self.summary["timings_ms"][name] = self.summary["timings_ms"].get(name, 0.0) + ms
+        return ms
+
+    # -- steps ----------------------------------------------------------------------
+
+    def move_to(self, start_pose: str) -> None:
+        if start_pose not in self.config.start_poses:
+            raise StepFailed("start_pose", "session", f"unknown start pose {start_pose!r} "
+                             f"(known: {', '.join(sorted(self.config.start_poses))})")
+        t0 = time.perf_counter()
+        cid = f"{self.request_id}-move-{uuid.uuid4().hex[:6]}"
+        self.report("start_pose", f"moving to {start_pose}", 0.05)
+        result = self._await("start_pose", "motion", m.MotionResult, cid, lambda: self._motion.put(
+            m.MotionCommand(request_id=cid, command="move_to", start_pose=start_pose)))
+        if result.status != "completed":
+            raise StepFailed("start_pose", "motion", f"move to {start_pose} {result.status}: "
+                             f"{result.reason}")
+        self._timed("move", t0)
+
+    def capture(self, rid: str, samples: int, iteration: int) -> m.PointCloud:
+        t0 = time.perf_counter()
+        self.report("capture", f"capturing {samples} frame(s)", 0.15)
+        cloud = self._await("capture", "sampler", m.PointCloud, rid, lambda: self._capture.put(
+            m.CaptureRequest(request_id=rid, samples=samples, camera_id=self.config.camera.camera_id,
+                             session_id=self.request_id, iteration=iteration)))
+        ms = self._timed("capture", t0)
+        self.summary["frames"] = self.summary.get("frames", 0) + samples
+        self.summary["points"] = self.summary.get("points", 0) + len(cloud.points)
+        self.report("capture", f"merged cloud of {len(cloud.points)} points from samples "
+                    f"{cloud.kept_samples} (counts {cloud.sample_counts}) in {ms:.0f} ms", 0.25,
+                    points=len(cloud.points), sample_counts=cloud.sample_counts,
+                    kept_samples=cloud.kept_samples)
+        return cloud
+
+    def clusters(self, rid: str, chosen: list[int] | None, interactive: bool) -> list[int]:
+        t0 = time.perf_counter()
+        clusters = self._await("clusters", "profiler", m.Clusters, rid, lambda: None)
+        self._timed("clusters", t0)
+        choices = [{"id": int(i), "points": int(s),
+                    "centroid": [round(float(c), 3) for c in cen],
+                    "extent": [round(float(e), 3) for e in ext]}
+                   for i, s, cen, ext in zip(clusters.ids, clusters.sizes, clusters.centroids,
+                                             clusters.extents)]
+        self.summary["clusters"] = len(choices)
+        if not choices:
+            raise StepFailed("clusters", "profiler", "no cluster found in the cloud")
+        if chosen is None:
+            chosen = list(clusters.selected)
+            if interactive:
+                answer = self._ask("clusters", "which clusters are the object?", choices, chosen)
+                chosen = [int(x) for x in (answer if isinstance(answer, list) else [answer])]
+        known = {c["id"] for c in choices}
+        unknown = [c for c in chosen if c not in known]
+        if unknown:
+            raise StepFailed("clusters", "session", f"cluster ids {unknown} do not exist "
+                             f"(clusters: {sorted(known)})")
+        self.report("clusters", f"{len(choices)} clusters; object: {chosen}", 0.35,
+                    clusters=choices, selected=chosen)
+        return chosen
+
+    def profiles_and_targets(self, rid: str, mode: str, cluster_ids: list[int],
+                             iteration: int) -> m.InspectionTargets:
+        t0 = time.perf_counter()
+        self.report("profiles", f"slicing profiles ({mode})", 0.4)
+        profiles = self._await("profiles", "profiler", m.Profiles, rid, lambda: self._profile.put(
+            m.ProfileRequest(request_id=rid, mode=mode, cluster_ids=cluster_ids,
+                             session_id=self.request_id, iteration=iteration)))
+        self._timed("profiles", t0)
+        n_profiles = len(profiles.axes)
+        self.summary["profiles"] = self.summary.get("profiles", 0) + n_profiles
+        self.summary["profile_points"] = (self.summary.get("profile_points", 0)
+                                          + len(profiles.points))
+        self.report("profiles", f"{n_profiles} profiles, {len(profiles.points)} points", 0.5,
+                    profiles=n_profiles, profile_points=len(profiles.points))
+        t0 = time.perf_counter()
+        targets = self._await("targets", "targets", m.InspectionTargets, rid, lambda: None)
+        self._timed("targets", t0)
+        self.summary["targets"] = len(targets.camera_poses)
+        self.summary["path_length_m"] = round(targets.path_length_m, 3)
+        self.report("targets", f"{len(targets.camera_poses)} targets, path "
+                    f"{targets.path_length_m:.2f} m", 0.6, targets=len(targets.camera_poses),
+                    path_length_m=targets.path_length_m)
+        return targets
+
+    def check_ik(self, targets: m.InspectionTargets) -> m.MotionPlan:
+        t0 = time.perf_counter()
+        self.report("ik", f"checking {len(targets.camera_poses)} targets with IK", 0.65)
+        try:
+            plan = self.bus.query(self.bus.keys.ik_query, targets, m.MotionPlan,
+                                  timeout=self.config.session.step_timeout_s)[0]
+        except BusError as exc:
+            raise StepFailed("ik", "motion", str(exc)) from None
+        self._timed("ik", t0)
+        reachable = int(plan.reachable.sum())
+        unreachable = [{"target": i, "reason": r} for i, r in enumerate(plan.reasons) if r]
+        self.summary.update(reachable=reachable, unreachable=len(unreachable),
+                            cycle_time_s=round(plan.cycle_time_s, 2),
+                            max_joint_jump_rad=round(plan.max_joint_jump_rad, 3))
+        self.report("ik", f"{reachable}/{len(plan.q)} reachable, cycle {plan.cycle_time_s:.1f} s,"
+                    f" largest joint jump {plan.max_joint_jump_rad:.2f} rad", 0.7,
+                    reachable=reachable, unreachable=unreachable[:50])
+        return plan
+
+    def execute(self, rid: str, plan: m.MotionPlan, interactive: bool) -> m.MotionResult | None:
+        if not plan.reachable.any():
+            raise StepFailed("execute", "motion", "no reachable target to execute")
+        if interactive and self.config.pipeline.tgt_preview:
+            answer = self._ask("preview", f"execute {int(plan.reachable.sum())} reachable targets "
+                               f"(cycle {plan.cycle_time_s:.1f} s)?",
+                               [{"id": "yes"}, {"id": "no"}], "yes")
+            if str(answer).lower() not in ("yes", "y"):
+                self.report("execute", "execution declined at preview", 0.9)
+                return None
+        t0 = time.perf_counter()
+        cid = f"{rid}-exec"
+        self.report("execute", f"executing {int(plan.reachable.sum())} targets", 0.75)
+        result = self._await("execute", "motion", m.MotionResult, cid, lambda: self._motion.put(
+            m.MotionCommand(request_id=cid, command="execute", plan_request_id=plan.request_id)))
+        self._timed("execute", t0)
+        self.summary["executed_targets"] = (self.summary.get("executed_targets", 0)
+                                            + result.executed_targets)
+        if result.status not in ("completed",):
+            raise StepFailed("execute", "motion", f"execution {result.status}: {result.reason}")
+        self.report("execute", f"executed {result.executed_targets}/{result.total_targets} "
+                    f"targets in {result.duration_s:.1f} s", 0.9)
+        return result
+
+    def save(self, targets: m.InspectionTargets, scene: str) -> str:
+        from services.targets.generate import Targets
+        from services.targets.paths import SavedPath, new_metadata, save_path
+
+        directory = Path(self.config.session.paths_directory)
+        out = directory / f"path-{time.strftime('%Y%m%d-%H%M%S')}-{self.request_id[:8]}.npz"
+        path = Targets(targets.camera_poses, targets.tcp_poses, targets.surface_points,
+                       targets.normals, targets.profile_ids)
+        out = save_path(out, SavedPath(path, new_metadata(scene=scene,
+                                                          parameters=targets.parameters)))
+        self.summary["saved_path"] = str(out)
+        self.report("save", f"path saved to {out}", 0.95, path=str(out))
+        return str(out)
+
+    # -- whole sessions ----------------------------------------------------------------
+
+    def run(self, args: dict[str, Any]) -> dict[str, Any]:
+        cfg = self.config
+        mode = str(args.get("mode") or cfg.pipeline.profile_mode)
+        samples = int(args.get("samples") or cfg.pipeline.samples)
+        start_pose = str(args.get("start_pose") or cfg.session.start_pose)
+        cluster_ids = args.get("cluster_ids")
+        interactive = not bool(args.get("yes", False))
+        iterations = int(args.get("iterations") or 1)
+        do_execute = bool(args.get("execute", True))
+        t_start = time.perf_counter()
+        self.summary.update(mode=mode, samples=samples, start_pose=start_pose,
+                            iterations=iterations)
+        self.move_to(start_pose)
+        targets = None
+        executed = 0  # auto mode: targets of earlier iterations already visited
+        for iteration in range(iterations):
+            rid = f"{self.request_id}-{iteration}"
+            if iterations > 1:
+                self.report("auto", f"iteration {iteration + 1}/{iterations}",
+                            iteration / iterations)
+            self.capture(rid, samples, iteration)
+            chosen = self.clusters(rid, cluster_ids, interactive and iteration == 0)
+            targets = self.profiles_and_targets(rid, mode, chosen, iteration)
+            plan = self.check_ik(_tail(targets, executed))
+            if do_execute:
+                self.execute(rid, plan, interactive and iteration == 0)
+            executed = len(targets.camera_poses)
+        if targets is not None and cfg.pipeline.tgt_save and args.get("save", True):
+            self.save(targets, str(args.get("scene", cfg.camera.scene)))
+        self.summary["timings_ms"]["total"] = (time.perf_counter() - t_start) * 1e3
+        self.summary["timings_ms"] = {k: round(v, 1) for k, v in
+                                      self.summary["timings_ms"].items()}
+        return self.summary
+
+    def replay(self, args: dict[str, Any]) -> dict[str, Any]:
+        """Execute a saved path again, shifted by x/y/z offsets."""
+        from services.targets.paths import load_path, offset_path
+
+        saved = load_path(Path(str(args["path"])))
+        offset = np.array([float(v) for v in args.get("offset", [0.0, 0.0, 0.0])])
+        t = offset_path(saved, offset).targets
+        targets = m.InspectionTargets(
+            request_id=self.request_id, camera_poses=t.camera_poses, tcp_poses=t.tcp_poses,
+            surface_points=t.surface_points, normals=t.normals, profile_ids=t.profile_ids,
+            parameters={"replay_of": str(args["path"]), "offset": offset.tolist()},
+            path_length_m=t.path_length_m)
+        self.summary.update(mode="replay", targets=len(targets.camera_poses),
+                            path=str(args["path"]))
+        self.move_to(str(args.get("start_pose") or self.config.session.start_pose))
+        plan = self.check_ik(targets)
+        if args.get("execute", True):
+            self.execute(self.request_id, plan, not bool(args.get("yes", False)))
+        return self.summary
+
+
+def _tail(targets: m.InspectionTargets, start: int) -> m.InspectionTargets:
+    """The targets from index `start` on: what an auto-mode iteration adds to the path."""
+    if start == 0:
+        return targets
+    return m.InspectionTargets(
+        request_id=targets.request_id, camera_poses=targets.camera_poses[start:],
+        tcp_poses=targets.tcp_poses[start:], surface_points=targets.surface_points[start:],
+        normals=targets.normals[start:], profile_ids=targets.profile_ids[start:],
+        parameters=targets.parameters, session_id=targets.session_id,
+        iteration=targets.iteration)

@@ -1,0 +1,110 @@
+"""The session service: one inspection at a time, questions answered over the bus."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import threading
+from typing import Any
+
+from common import messages as m
+from common.bus import Bus
+from common.config import Config
+from common.service import service_main
+from services.session.controller import Cancelled, Inbox, InspectionSession, StepFailed
+
+log = logging.getLogger(__name__)
+
+ANSWER_TIMEOUT_S = 600.0
+
+
+class SessionService:
+    def __init__(self, bus: Bus, config: Config):
+        self.bus, self.config = bus, config
+        self._lock = threading.Lock()
+        self._running: threading.Thread | None = None
+        self._cancelled = threading.Event()
+        self._answers: dict[str, Any] = {}
+        self._answer_cond = threading.Condition()
+
+    def start(self) -> None:
+        self.inbox = Inbox(self.bus)
+        self._status = self.bus.publisher(self.bus.keys.session_status, m.SessionStatus)
+        self.bus.subscribe(self.bus.keys.session_command, m.SessionCommand, self.on_command,
+                           queue_size=64)
+
+    def stop(self) -> None:
+        self._cancelled.set()
+        if self._running is not None:
+            self._running.join(3.0)
+
+    def on_command(self, cmd: m.SessionCommand) -> None:
+        if cmd.command == "answer":
+            with self._answer_cond:
+                self._answers[str(cmd.args.get("step", ""))] = cmd.args.get("value")
+                self._answer_cond.notify_all()
+            return
+        if cmd.command == "cancel":
+            self._cancelled.set()
+            return
+        if cmd.command not in ("inspect", "replay"):
+            self.bus.report_error(self.bus.keys.session_command,
+                                  f"unknown session command {cmd.command!r} "
+                                  "(inspect, replay, answer, cancel)", cmd.request_id)
+            return
+        with self._lock:
+            if self._running is not None and self._running.is_alive():
+                self.bus.report_error(self.bus.keys.session_command,
+                                      "a session is already running", cmd.request_id)
+                return
+            self._cancelled.clear()
+            self._running = threading.Thread(target=self._run, args=(cmd,), daemon=True,
+                                             name=f"session-{cmd.request_id}")
+            self._running.start()
+
+    def _ask(self, session: InspectionSession):
+        def ask(step: str, question: str, choices: list[dict[str, Any]], default: Any) -> Any:
+            with self._answer_cond:
+                self._answers.pop(step, None)
+            session.report(step, question, 0.0, state="waiting", question=question,
+                           choices=choices, default=default)
+            with self._answer_cond:
+                got = self._answer_cond.wait_for(
+                    lambda: step in self._answers or self._cancelled.is_set(), ANSWER_TIMEOUT_S)
+                if self._cancelled.is_set():
+                    raise Cancelled(step)
+                if not got:
+                    raise StepFailed(step, "session", "no answer from the operator")
+                answer = self._answers.pop(step)
+            return default if answer is None else answer
+        return ask
+
+    def _run(self, cmd: m.SessionCommand) -> None:
+        session = InspectionSession(self.bus, self.config, self.inbox, cmd.request_id,
+                                    self._status.put, lambda *a: None, self._cancelled)
+        session._ask = self._ask(session)
+        try:
+            summary = session.replay(cmd.args) if cmd.command == "replay" else session.run(cmd.args)
+        except StepFailed as exc:
+            session.report(exc.step, f"failed: {exc.reason} (service {exc.service})", 1.0,
+                           state="failed", service=exc.service, error=exc.reason,
+                           summary=session.summary)
+            return
+        except Cancelled as exc:
+            session.report(str(exc), "cancelled", 1.0, state="failed", service="session",
+                           error="cancelled")
+            return
+        except Exception as exc:
+            log.exception("session %s crashed", cmd.request_id)
+            session.report("session", f"failed: {type(exc).__name__}: {exc}", 1.0,
+                           state="failed", service="session", error=str(exc))
+            return
+        session.report("done", "inspection complete", 1.0, state="done", summary=summary)
+
+
+def _factory(bus: Bus, config: Config, _args: argparse.Namespace) -> SessionService:
+    return SessionService(bus, config)
+
+
+def main(argv: list[str] | None = None) -> int:
+    return service_main("session", _factory, argv, description=__doc__)
