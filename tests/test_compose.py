@@ -1,0 +1,68 @@
+"""compose.yaml: valid Compose Specification, and what `surfpath up` makes of it."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import jsonschema
+import pytest
+import yaml
+
+from services.session.up import (ComposeError, load_compose, select, start_order,
+                                 supervisord_conf)
+
+ROOT = Path(__file__).resolve().parents[1]
+SPEC = ROOT.parent / "shared" / "reference" / "compose-spec.json"
+EXPECTED = {"router", "camera", "sampler", "profiler", "targets", "motion", "recorder",
+            "viewer", "session"}
+
+
+def test_compose_validates_against_the_specification():
+    if not SPEC.exists():
+        pytest.skip("compose-spec.json not present")
+    jsonschema.validate(yaml.safe_load((ROOT / "compose.yaml").read_text()),
+                        json.loads(SPEC.read_text()))
+
+
+def test_one_service_per_process_with_command_and_restart():
+    services = load_compose(ROOT / "compose.yaml", env={})
+    assert set(services) == EXPECTED
+    for svc in services.values():
+        assert svc.command[:2] == ["python", "-m"] and svc.command[2] == f"services.{svc.name}"
+        assert svc.restart in ("on-failure", "always")
+        assert (ROOT / "services" / svc.name / "__main__.py").exists()
+
+
+def test_start_order_puts_dependencies_first():
+    services = load_compose(ROOT / "compose.yaml", env={})
+    order = start_order(services)
+    assert order[0] == "router"
+    for svc in services.values():
+        for dep in svc.depends_on:
+            assert order.index(dep) < order.index(svc.name)
+    assert "viewer" not in select(services, [])
+    assert "viewer" in select(services, ["viewer"])
+
+
+def test_supervisord_programs_follow_the_compose_file(tmp_path: Path):
+    services = select(load_compose(ROOT / "compose.yaml", env={}), [])
+    conf = supervisord_conf(services, tmp_path, {"SURFPATH__BUS__PREFIX": '"x"'})
+    for name in services:
+        assert f"[program:{name}]" in conf
+    assert "autorestart=unexpected" in conf and "autorestart=true" in conf
+    assert 'SURFPATH__BUS__PREFIX="\\"x\\""' in conf
+
+
+def test_bad_compose_files_are_named(tmp_path: Path):
+    bad = tmp_path / "compose.yaml"
+    bad.write_text("services:\n  a:\n    command: [x]\n    depends_on: [b]\n")
+    with pytest.raises(ComposeError, match="unknown service 'b'"):
+        load_compose(bad, env={})
+    bad.write_text("services:\n  a:\n    command: [x]\n    depends_on: [b]\n"
+                   "  b:\n    command: [y]\n    depends_on: [a]\n")
+    with pytest.raises(ComposeError, match="cycle"):
+        start_order(load_compose(bad, env={}))
+    bad.write_text("services:\n  a:\n    command: [x]\n    restart: sometimes\n")
+    with pytest.raises(ComposeError, match="restart policy"):
+        load_compose(bad, env={})
