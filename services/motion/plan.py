@@ -1,0 +1,66 @@
+"""From inspection targets to a motion plan: IK per target, policy, trajectory.
+
+Policy for targets that are unreachable or collide: "skip" leaves them out of the
+trajectory (the plan still lists each with its reason); "abort" makes a plan with an
+empty trajectory that the service refuses to execute. Either way a target that failed
+is never visited.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from common import messages as m
+from services.motion.ik import IkResult, IkSolver
+from services.motion.trajectory import Limits, Trajectory, build_trajectory
+
+PLAN_SAMPLE_HZ = 10.0  # the plan's sampled trajectory is for display; execution re-times
+
+
+@dataclass
+class Planned:
+    message: m.MotionPlan
+    ik: IkResult
+    trajectory: Trajectory | None  # None: the policy aborts this plan
+
+
+def unreachable_summary(ik: IkResult, limit: int = 5) -> str:
+    bad = np.flatnonzero(~ik.reachable)
+    shown = "; ".join(f"#{i}: {ik.reasons[i]}" for i in bad[:limit])
+    more = f"; and {len(bad) - limit} more" if len(bad) > limit else ""
+    return f"{len(bad)} of {len(ik)} targets unreachable ({shown}{more})"
+
+
+def plan_path(solver: IkSolver, request_id: str, poses: np.ndarray, q_start: np.ndarray,
+              limits: Limits, frame: str = "camera", free_roll: bool = False,
+              policy: str = "skip", dwell_s: float = 0.0) -> Planned:
+    if policy not in ("skip", "abort"):
+        raise ValueError(f"unreachable policy must be skip or abort, got {policy!r}")
+    t0 = time.perf_counter()
+    ik = solver.solve_path(poses, frame, q_start, free_roll)
+    t_ik = time.perf_counter()
+    reach = np.flatnonzero(ik.reachable)
+    trajectory: Trajectory | None = None
+    if policy == "skip" or len(reach) == len(ik):
+        trajectory = build_trajectory(q_start, ik.q[reach], limits, dwell_s, target_ids=reach)
+    if trajectory is not None and len(reach):
+        times, samples, _ = trajectory.sample_uniform(PLAN_SAMPLE_HZ)
+        target_times = trajectory.target_times
+        jump, cycle = trajectory.max_joint_jump_rad, trajectory.cycle_time_s
+    else:
+        times, samples = np.zeros(0), np.zeros((0, 7))
+        target_times, jump, cycle = np.zeros(0), 0.0, 0.0
+    timings = dict(ik.timings_ms)
+    timings["trajectory"] = (time.perf_counter() - t_ik) * 1e3
+    timings["total"] = (time.perf_counter() - t0) * 1e3
+    message = m.MotionPlan(
+        request_id=request_id, frame=frame, q=ik.q, reachable=ik.reachable,
+        reasons=list(ik.reasons), position_error_mm=ik.position_error_mm,
+        orientation_error_deg=ik.orientation_error_deg, iterations=ik.iterations,
+        times=times, trajectory=samples, target_times=target_times,
+        max_joint_jump_rad=jump, cycle_time_s=cycle, free_roll=free_roll, policy=policy,
+        timings_ms=timings)
+    return Planned(message, ik, trajectory)

@@ -1,0 +1,211 @@
+"""The motion service loop: IK query, motion commands, joint-state stream (see __init__)."""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import logging
+import threading
+import time
+from typing import Iterator
+
+import numpy as np
+
+from common import messages as m
+from common.bus import Bus
+from common.config import Config
+from common.robot import joint_limits
+from common.service import service_main
+from services.motion.collision import CollisionChecker, load_scene_obstacles
+from services.motion.executor import ArmBackend, ArmBusy, SimulatedArm
+from services.motion.ik import IkSettings, IkSolver
+from services.motion.plan import Planned, plan_path, unreachable_summary
+from services.motion.trajectory import Limits, build_trajectory, move_trajectory
+
+log = logging.getLogger("motion")
+
+IDLE_HZ = 10.0
+PLANS_KEPT = 32
+
+
+class MotionService:
+    def __init__(self, bus: Bus, config: Config, arm: ArmBackend | None = None,
+                 scene: str | None = None):
+        self.bus, self.config = bus, config
+        motion = config.motion
+        self.keys = bus.keys
+        t0 = time.perf_counter()
+        self.collision: CollisionChecker | None = None
+        if motion.check_collisions:
+            scene_name = config.camera.scene if scene is None else scene
+            obstacles = load_scene_obstacles(scene_name) if scene_name else []
+            self.collision = CollisionChecker(obstacles)
+            log.info("collision model: scene %r, %d obstacles, %d pairs", scene_name,
+                     len(obstacles), self.collision.pairs)
+        self.solver = IkSolver(IkSettings.from_config(motion), collision=self.collision)
+        self.limits = Limits.scaled(motion.velocity_scale, motion.acceleration_scale)
+        self.joint_limits = joint_limits()
+        self._state_pub = bus.publisher(self.keys.joint_state, m.JointState, stream=True)
+        self._plan_pub = bus.publisher(self.keys.motion_plan, m.MotionPlan)
+        self._result_pub = bus.publisher(self.keys.motion_result, m.MotionResult)
+        start = np.array(config.start_poses[config.session.start_pose].joints)
+        self.arm = arm or SimulatedArm(start, publish=self._state_pub.put,
+                                       rate_hz=motion.joint_state_hz, idle_hz=IDLE_HZ,
+                                       sim_speed=motion.sim_speed)
+        self._plans: collections.OrderedDict[str, Planned] = collections.OrderedDict()
+        self._plans_lock = threading.Lock()
+        self._busy = threading.Lock()
+        self._worker: threading.Thread | None = None
+        log.info("motion ready in %.0f ms at start pose %s", (time.perf_counter() - t0) * 1e3,
+                 config.session.start_pose)
+
+    def start(self) -> None:
+        self.bus.queryable(self.keys.ik_query, m.InspectionTargets, self._on_ik_query)
+        self.bus.subscribe(self.keys.motion_command, m.MotionCommand, self._on_command)
+
+    def stop(self) -> None:
+        self.arm.stop()
+        if self._worker is not None:
+            self._worker.join(5.0)
+        self.arm.close()
+
+    # -- IK query ------------------------------------------------------------------------
+    def plan(self, targets: m.InspectionTargets) -> Planned:
+        motion = self.config.motion
+        planned = plan_path(self.solver, targets.request_id, targets.camera_poses,
+                            self.arm.state().q, self.limits, "camera", motion.free_roll,
+                            motion.unreachable_policy, self.config.pipeline.tgt_motion_delay)
+        msg = planned.message
+        log.info("plan %s: %d/%d targets reachable, cycle %.1f s, largest joint jump %.3f rad, "
+                 "IK %.1f ms", msg.request_id, int(msg.reachable.sum()), len(msg.reachable),
+                 msg.cycle_time_s, msg.max_joint_jump_rad, msg.timings_ms.get("ik", 0.0))
+        with self._plans_lock:
+            self._plans[msg.request_id] = planned
+            self._plans.move_to_end(msg.request_id)
+            while len(self._plans) > PLANS_KEPT:
+                self._plans.popitem(last=False)
+        return planned
+
+    def _on_ik_query(self, targets: m.InspectionTargets) -> Iterator[m.MotionPlan]:
+        planned = self.plan(targets)
+        self._plan_pub.put(planned.message)
+        yield planned.message
+
+    # -- commands ------------------------------------------------------------------------
+    def _result(self, cmd: m.MotionCommand, status: str, reason: str = "",
+                executed: int = 0, total: int = 0, duration: float = 0.0) -> None:
+        if status == "failed":
+            log.warning("%s %s failed: %s", cmd.command, cmd.request_id, reason)
+        self._result_pub.put(m.MotionResult(
+            request_id=cmd.request_id, command=cmd.command, status=status,
+            executed_targets=executed, total_targets=total, reason=reason, duration_s=duration))
+
+    def _on_command(self, cmd: m.MotionCommand) -> None:
+        if cmd.command in ("stop", "pause", "resume"):
+            done = getattr(self.arm, cmd.command)()
+            if done:
+                self._result(cmd, "completed")
+            else:
+                self._result(cmd, "failed", f"nothing to {cmd.command}: the arm is "
+                             + ("idle" if cmd.command != "resume" else "not paused"))
+            return
+        if cmd.command == "execute":
+            job = self._prepare_execute(cmd)
+        else:
+            job = self._prepare_move(cmd)
+        if job is None:
+            return
+        if not self._busy.acquire(blocking=False):
+            self._result(cmd, "failed", "the arm is busy with another motion (stop it first)")
+            return
+        self._worker = threading.Thread(target=self._run, args=(cmd, *job),
+                                        name=f"motion:{cmd.request_id}", daemon=True)
+        self._worker.start()
+
+    def _prepare_execute(self, cmd: m.MotionCommand):
+        with self._plans_lock:
+            planned = self._plans.get(cmd.plan_request_id)
+        if planned is None:
+            self._result(cmd, "failed", f"no plan for request {cmd.plan_request_id!r} "
+                         "(query motion/ik with the targets first)")
+            return None
+        ik, total = planned.ik, len(planned.ik)
+        if planned.trajectory is None:
+            self._result(cmd, "aborted", f"policy abort: {unreachable_summary(ik)}",
+                         total=total)
+            return None
+        reach = np.flatnonzero(ik.reachable)
+        if not len(reach):
+            self._result(cmd, "failed", f"nothing to execute: {unreachable_summary(ik)}",
+                         total=total)
+            return None
+        note = f"skipped {unreachable_summary(ik)}" if len(reach) < total else ""
+        return ("plan", ik.q[reach], reach, total, note)
+
+    def _prepare_move(self, cmd: m.MotionCommand):
+        if cmd.start_pose:
+            pose = self.config.start_poses.get(cmd.start_pose)
+            if pose is None:
+                self._result(cmd, "failed", f"unknown start pose {cmd.start_pose!r} "
+                             f"(known: {', '.join(sorted(self.config.start_poses))})")
+                return None
+            goal = np.array(pose.joints)
+        elif cmd.q:
+            goal = np.array(cmd.q, dtype=float)
+            if goal.shape != (7,):
+                self._result(cmd, "failed", f"q needs 7 joint angles, got {len(cmd.q)}")
+                return None
+        else:
+            self._result(cmd, "failed", "move_to needs start_pose or q")
+            return None
+        lim = self.joint_limits
+        outside = np.flatnonzero((goal < lim.lower) | (goal > lim.upper))
+        if outside.size:
+            j = int(outside[0])
+            self._result(cmd, "failed", f"q[{j}] = {goal[j]:.4f} rad is outside the limits "
+                         f"[{lim.lower[j]:.4f}, {lim.upper[j]:.4f}]")
+            return None
+        if self.collision is not None:
+            reason = self.collision.reason(goal)
+            if reason:
+                self._result(cmd, "failed", f"goal configuration collides: {reason}")
+                return None
+        return ("move", goal[None], np.array([-1]), 1, "")
+
+    def _run(self, cmd: m.MotionCommand, kind: str, goals: np.ndarray, ids: np.ndarray,
+             total: int, note: str) -> None:
+        try:
+            q_now = self.arm.state().q
+            if kind == "move":
+                trajectory = move_trajectory(q_now, goals[0], self.limits)
+            else:  # re-timed from where the arm is now, through the plan's solutions
+                trajectory = build_trajectory(q_now, goals, self.limits,
+                                              self.config.pipeline.tgt_motion_delay, ids)
+            log.info("%s %s: %d waypoints, %.1f s", cmd.command, cmd.request_id, len(goals),
+                     trajectory.duration_s)
+            outcome = self.arm.follow(trajectory)
+            executed = outcome.targets_reached if kind == "plan" else int(
+                outcome.status == "completed")
+            reason = note if outcome.status == "completed" else "stopped on request"
+            self._result(cmd, outcome.status, reason, executed, total, outcome.duration_s)
+        except (ArmBusy, ValueError) as exc:
+            self._result(cmd, "failed", str(exc), total=total)
+        except Exception as exc:
+            log.exception("motion %s failed", cmd.request_id)
+            self._result(cmd, "failed", f"{type(exc).__name__}: {exc}", total=total)
+        finally:
+            self._busy.release()
+
+
+def _factory(bus: Bus, config: Config, args: argparse.Namespace) -> MotionService:
+    return MotionService(bus, config, scene=args.scene)
+
+
+def _arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--scene", default=None,
+                        help="scene for collision checks (default: camera.scene; '' for none)")
+
+
+def main(argv: list[str] | None = None) -> int:
+    return service_main("motion", _factory, argv, _arguments,
+                        description="Panda IK, trajectories and simulated execution")

@@ -1,0 +1,147 @@
+"""placo IK on the real Panda model: round trips, reach, limits, free roll, collisions."""
+
+from __future__ import annotations
+
+import numpy as np
+import open3d as o3d
+import pytest
+
+from common.config import load_config
+from common.geometry import matrix_to_pose7, pose7_to_matrix, rotation_angle_deg
+from common.robot import CAMERA_FRAME, TCP_FRAME, joint_limits
+from services.motion.collision import CollisionChecker, obstacles_from_meshes
+from services.motion.ik import IkError, IkSettings, IkSolver
+from services.motion.samples import wave_sheet_path
+
+CONFIG = load_config(env={})
+SEED = np.array(CONFIG.start_poses["down_med"].joints)
+LIMITS = joint_limits()
+
+
+@pytest.fixture(scope="module")
+def solver() -> IkSolver:
+    return IkSolver(IkSettings.from_config(CONFIG.motion))
+
+
+def random_configs(n: int, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return LIMITS.lower + rng.random((n, 7)) * (LIMITS.upper - LIMITS.lower)
+
+
+def fk_poses(solver: IkSolver, Q: np.ndarray, frame: str) -> np.ndarray:
+    return np.array([matrix_to_pose7(solver.model.fk(q, frame)) for q in Q])
+
+
+def assert_errors_honest(solver: IkSolver, poses: np.ndarray, result, frame: str) -> None:
+    """The reported errors are those of an independent FK of the returned q."""
+    T_goal = pose7_to_matrix(poses)
+    for i in np.flatnonzero(result.reachable):
+        T = solver.model.fk(result.q[i], frame)
+        pos_mm = np.linalg.norm(T[:3, 3] - T_goal[i, :3, 3]) * 1e3
+        ang = rotation_angle_deg(T_goal[i, :3, :3], T[:3, :3])
+        assert pos_mm <= CONFIG.motion.position_tolerance_mm
+        assert pos_mm == pytest.approx(result.position_error_mm[i], abs=1e-6)
+        if not result.free_roll:
+            assert ang <= CONFIG.motion.orientation_tolerance_deg
+
+
+@pytest.mark.parametrize("frame,link", [("camera", CAMERA_FRAME), ("tcp", TCP_FRAME)])
+def test_round_trip_of_random_configurations(solver: IkSolver, frame: str, link: str) -> None:
+    Q = random_configs(220, seed=7)
+    poses = fk_poses(solver, Q, link)
+    result = solver.solve_path(poses, frame, SEED)
+    assert result.success_rate >= 0.99, [r for r in result.reasons if r][:5]
+    assert result.q.shape == (220, 7) and result.iterations.dtype == np.int32
+    assert all((r == "") == ok for r, ok in zip(result.reasons, result.reachable))
+    assert_errors_honest(solver, poses, result, link)
+
+
+def test_pose_far_from_the_base_is_unreachable_with_reason(solver: IkSolver) -> None:
+    far = [1.5, 0.0, 0.333, 1.0, 0.0, 0.0, 0.0]  # 1.5 m out, at shoulder height
+    result = solver.solve_path([far], "camera", SEED)
+    assert not result.reachable[0]
+    assert "out of reach" in result.reasons[0] and "1.50 m" in result.reasons[0]
+    assert result.position_error_mm[0] > 500
+
+
+def test_joint_limits_are_never_violated(solver: IkSolver) -> None:
+    rng = np.random.default_rng(3)
+    # A box larger than the workspace: many poses are out of reach and pull at the limits.
+    xyz = rng.uniform([-1.2, -1.2, -0.4], [1.2, 1.2, 1.6], (150, 3))
+    quat = rng.normal(size=(150, 4))
+    quat /= np.linalg.norm(quat, axis=1, keepdims=True)
+    for free_roll in (False, True):
+        result = solver.solve_path(np.hstack([xyz, quat]), "camera", SEED, free_roll)
+        assert (result.q >= LIMITS.lower - 1e-9).all() and (result.q <= LIMITS.upper + 1e-9).all()
+        assert 0 < result.reachable.sum() < len(xyz)
+
+
+def test_seeded_path_keeps_neighbouring_solutions_close(solver: IkSolver) -> None:
+    path = wave_sheet_path(200)
+    result = solver.solve_path(path, "camera", SEED)
+    assert result.reachable.all()
+    assert np.abs(np.diff(result.q, axis=0)).max() < 0.1  # 2.5 mm between targets
+    assert np.median(result.iterations) <= 5
+    assert_errors_honest(solver, path, result, CAMERA_FRAME)
+
+
+def test_free_roll_ignores_roll_within_tolerance() -> None:
+    rolled = IkSolver(IkSettings(roll_tolerance_deg=15.0))
+    Q = random_configs(60, seed=11)
+    T = np.array([rolled.model.fk(q, CAMERA_FRAME) for q in Q])
+    fixed = rolled.solve_path(matrix_to_pose7(T), "camera", SEED, free_roll=False)
+    free = rolled.solve_path(matrix_to_pose7(T), "camera", SEED, free_roll=True)
+    assert free.reachable.sum() >= fixed.reachable.sum() - 1
+    ok = free.reachable
+    assert (np.abs(free.roll_deg[ok]) <= 15.0 + CONFIG.motion.orientation_tolerance_deg).all()
+    # Optical axis within tolerance even where the roll is not the target's.
+    for i in np.flatnonzero(ok):
+        z = rolled.model.fk(free.q[i], CAMERA_FRAME)[:3, 2]
+        tilt = np.degrees(np.arccos(np.clip(z @ T[i, :3, 2], -1, 1)))
+        assert tilt <= CONFIG.motion.orientation_tolerance_deg
+
+
+def test_free_roll_with_zero_tolerance_is_the_full_orientation() -> None:
+    strict = IkSolver(IkSettings(roll_tolerance_deg=0.0))
+    path = wave_sheet_path(20)
+    result = strict.solve_path(path, "camera", SEED, free_roll=True)
+    assert result.reachable.all()
+    T_goal = pose7_to_matrix(path)
+    for i in range(len(path)):
+        T = strict.model.fk(result.q[i], CAMERA_FRAME)
+        assert rotation_angle_deg(T_goal[i, :3, :3], T[:3, :3]) <= 0.5
+
+
+def test_bad_requests_name_the_problem(solver: IkSolver) -> None:
+    with pytest.raises(IkError, match="N x 7"):
+        solver.solve_path(np.zeros((3, 6)), "camera", SEED)
+    with pytest.raises(IkError, match="frame"):
+        solver.solve_path(wave_sheet_path(2), "flange", SEED)
+    with pytest.raises(IkError, match="zero quaternion"):
+        solver.solve_path([[0.4, 0, 0.4, 0, 0, 0, 0]], "camera", SEED)
+    with pytest.raises(IkError, match="q_seed"):
+        solver.solve_path(wave_sheet_path(2), "camera", np.zeros(6))
+
+
+def test_self_collision_is_reported_with_the_links() -> None:
+    checker = CollisionChecker()
+    for name, pose in CONFIG.start_poses.items():
+        assert checker.reason(np.array(pose.joints)) == "", name
+    folded = np.array([0.0, 0.0, 0.0, -3.0, 0.0, 0.5, 0.0])  # elbow folds the hand onto link 1..3
+    hits = checker.collisions(folded, first_only=False)
+    assert hits and all(not b.startswith("obstacle:") for _, b in hits)
+    assert checker.reason(folded).startswith("self-collision: panda_")
+
+
+def test_target_inside_a_scene_object_is_unreachable_with_the_object_named() -> None:
+    solver = IkSolver()
+    path = wave_sheet_path(10)
+    T0 = pose7_to_matrix(path[0])
+    box = o3d.geometry.TriangleMesh.create_box(0.2, 0.2, 0.05)
+    # Around the hand of the first target: the arm reaches the pose but sits in the box.
+    box.translate(T0[:3, 3] + T0[:3, 2] * -0.12 - np.array([0.1, 0.1, 0.025]))
+    solver.collision = CollisionChecker(obstacles_from_meshes([box], prefix="crate"))
+    result = solver.solve_path(path, "camera", SEED)
+    assert not result.reachable[0]
+    assert "crate0" in result.reasons[0] and result.reasons[0].startswith("collision:")
+    assert result.reachable[-1]  # the far end of the profile is clear of the box

@@ -1,0 +1,85 @@
+"""Trapezoidal joint trajectories: limits, waypoints, dwell, jumps, bad input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from common.robot import ACCELERATION_LIMITS, joint_limits
+from services.motion.trajectory import (Limits, TrajectoryError, build_trajectory,
+                                        finite_difference_peaks, move_trajectory,
+                                        segment_timing)
+
+LIMITS = joint_limits()
+
+
+def random_waypoints(n: int, seed: int, spread: float = 1.0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    centre = (LIMITS.lower + LIMITS.upper) / 2
+    half = (LIMITS.upper - LIMITS.lower) / 2 * spread
+    return centre + (rng.random((n, 7)) * 2 - 1) * half
+
+
+@pytest.mark.parametrize("scale", [0.2, 0.5, 1.0])
+def test_velocity_and_acceleration_limits_hold(scale: float) -> None:
+    limits = Limits.scaled(scale, scale)
+    np.testing.assert_allclose(limits.velocity, LIMITS.velocity * scale)
+    np.testing.assert_allclose(limits.acceleration, ACCELERATION_LIMITS * scale)
+    Q = np.vstack([random_waypoints(12, seed=1), random_waypoints(6, seed=2, spread=0.02)])
+    tr = build_trajectory(Q[0], Q[1:], limits)
+    times, q, dq = tr.sample_uniform(1000.0)
+    v, a = finite_difference_peaks(times, q)
+    assert (v <= limits.velocity * (1 + 1e-6)).all()
+    assert (a <= limits.acceleration * (1 + 1e-3)).all()
+    assert (np.abs(dq) <= limits.velocity * (1 + 1e-9)).all()
+    # Time-optimal per segment: some joint reaches its velocity or acceleration limit.
+    assert (v / limits.velocity).max() > 0.99 or (a / limits.acceleration).max() > 0.99
+
+
+def test_passes_through_every_target_at_rest_and_dwells() -> None:
+    limits = Limits.scaled(0.5, 0.5)
+    Q = random_waypoints(6, seed=4, spread=0.5)
+    ids = np.array([0, 2, 3, 5, 7])
+    plain = build_trajectory(Q[0], Q[1:], limits, target_ids=ids)
+    dwell = build_trajectory(Q[0], Q[1:], limits, dwell_s=0.4, target_ids=ids)
+    assert dwell.cycle_time_s == pytest.approx(plain.cycle_time_s + 5 * 0.4)
+    q, dq = dwell.sample(dwell.target_times)
+    np.testing.assert_allclose(q, Q[1:], atol=1e-12)
+    np.testing.assert_allclose(dq, 0.0, atol=1e-12)
+    # Halfway through each dwell the arm still stands on its target.
+    q_mid, dq_mid = dwell.sample(dwell.target_times + 0.2)
+    np.testing.assert_allclose(q_mid, Q[1:], atol=1e-12)
+    np.testing.assert_allclose(dq_mid, 0.0, atol=1e-12)
+    assert dwell.targets_reached(dwell.target_times[2]) == 3
+    assert dwell.max_joint_jump_rad == pytest.approx(np.abs(np.diff(Q[1:], axis=0)).max())
+
+
+def test_segment_timing_is_the_closed_form() -> None:
+    limits = Limits(np.ones(7), np.ones(7))
+    assert segment_timing(np.zeros(7), limits) == (0.0, 0.0)
+    T, ta = segment_timing(np.full(7, 0.25), limits)  # triangular: 2 sqrt(0.25)
+    assert (T, ta) == pytest.approx((1.0, 0.5))
+    T, ta = segment_timing(np.full(7, 4.0), limits)  # cruise: 4 / 1 + 1 / 1
+    assert (T, ta) == pytest.approx((5.0, 1.0))
+
+
+def test_repeated_waypoint_and_single_move() -> None:
+    limits = Limits.scaled(0.5, 0.5)
+    q0 = random_waypoints(1, seed=9)[0]
+    tr = build_trajectory(q0, np.vstack([q0, q0]), limits)
+    assert tr.cycle_time_s == 0.0 and tr.max_joint_jump_rad == 0.0
+    q, dq = tr.sample([0.0, 1.0])
+    np.testing.assert_allclose(q, [q0, q0])
+    move = move_trajectory(q0, q0 + 0.3, limits)
+    assert move.targets_reached(move.duration_s) == 0  # a move has no inspection target
+    np.testing.assert_allclose(move.sample(move.duration_s)[0][0], q0 + 0.3)
+
+
+def test_bad_waypoints_are_rejected() -> None:
+    limits = Limits.scaled(0.5, 0.5)
+    with pytest.raises(TrajectoryError, match="7 joint"):
+        build_trajectory(np.zeros(6), np.zeros((2, 7)), limits)
+    with pytest.raises(TrajectoryError, match="NaN"):
+        build_trajectory(np.zeros(7), np.full((2, 7), np.nan), limits)
+    with pytest.raises(TrajectoryError, match="scales"):
+        Limits.scaled(0.0, 0.5)
