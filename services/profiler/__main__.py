@@ -1,0 +1,3 @@
+from services.profiler.service import main
+
+raise SystemExit(main())

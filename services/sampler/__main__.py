@@ -1,0 +1,3 @@
+from services.sampler.service import main
+
+raise SystemExit(main())

@@ -1,0 +1,90 @@
+"""Alg. 1 steps 3-4 composed from the sampler's stages, with the time each stage takes."""
+
+from __future__ import annotations
+
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import Iterator
+
+import numpy as np
+
+from common.config import PipelineConfig
+from common.messages import RgbdFrame
+from services.sampler.stages import (FrameCloud, crop_mask, depth_to_points, merge_clouds,
+                                     select_by_count_histogram)
+
+
+class PerceptionError(ValueError):
+    """Input the pipeline cannot turn into a result (no depth, nothing left, no cluster)."""
+
+
+class Timings(dict):
+    """Stage name -> milliseconds; a stage run several times adds up."""
+
+    @contextmanager
+    def stage(self, name: str) -> Iterator[None]:
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self[name] = self.get(name, 0.0) + (time.perf_counter() - t0) * 1e3
+
+
+def flying_jump(params: PipelineConfig) -> float:
+    """Depth jump between neighbouring pixels that marks a flying pixel: three voxels."""
+    return 3.0 * params.spacing
+
+
+def frame_cloud(frame: RgbdFrame, params: PipelineConfig, timings: Timings) -> FrameCloud:
+    """One frame -> its cropped world-frame cloud (Alg. 1 step 3: GeneratePointCloud, FilterPCD)."""
+    with timings.stage("depth_to_points"):
+        cloud = depth_to_points(frame.depth, frame.K, frame.depth_scale, frame.T_world_camera,
+                                params.depth_trunc + params.manual_offset,
+                                flying_jump_m=flying_jump(params), color=frame.color)
+    with timings.stage("crop"):
+        keep = crop_mask(cloud.points, params.trim_base, params.offset_y, params.offset_z)
+        cloud.points, cloud.colors = cloud.points[keep], cloud.colors[keep]
+    return cloud
+
+
+@dataclass
+class Sample:
+    """The merged cloud of one capture and how it was made."""
+
+    points: np.ndarray
+    colors: np.ndarray
+    viewpoint: np.ndarray
+    view_axis: np.ndarray
+    sample_counts: list[int]
+    kept_samples: list[int]
+    timings: Timings = field(default_factory=Timings)
+
+
+def merge_samples(frames: list[RgbdFrame], clouds: list[FrameCloud], params: PipelineConfig,
+                  timings: Timings) -> Sample:
+    """Alg. 1 step 4: vote on the point counts, merge the kept clouds."""
+    if not frames:
+        raise PerceptionError("no frames to merge")
+    if all(c.valid_pixels == 0 for c in clouds):
+        raise PerceptionError(f"no valid depth in any of the {len(frames)} frames "
+                              f"(within {params.depth_trunc + params.manual_offset:.2f} m)")
+    counts = [len(c.points) for c in clouds]
+    if not any(counts):
+        raise PerceptionError("everything was cropped away (trim_base, offset_y, offset_z)")
+    with timings.stage("select"):
+        kept = select_by_count_histogram(counts)
+    with timings.stage("merge"):
+        points, colors = merge_clouds(clouds, kept)
+    # The frames of one capture share a pose: the viewpoint is the first kept frame's camera.
+    T = frames[kept[0]].T_world_camera
+    return Sample(points=points, colors=colors, viewpoint=T[:3, 3].copy(),
+                  view_axis=T[:3, 2].copy(), sample_counts=counts, kept_samples=kept,
+                  timings=timings)
+
+
+def sample(frames: list[RgbdFrame], params: PipelineConfig) -> Sample:
+    """Frames of one capture -> the merged cloud (steps 3 and 4 in one call)."""
+    timings = Timings()
+    clouds = [frame_cloud(f, params, timings) for f in frames]
+    return merge_samples(frames, clouds, params, timings)

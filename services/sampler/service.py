@@ -1,0 +1,201 @@
+"""The sampler service: a thin loop around `services.sampler.pipeline`."""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import logging
+import threading
+import time
+from typing import Iterator
+
+import numpy as np
+import zenoh
+
+from common.bus import Bus, BusError
+from common.config import Config
+from common.messages import CaptureRequest, MessageError, PointCloud, RgbdFrame
+from common.service import service_main
+from services.sampler.pipeline import PerceptionError, Timings, frame_cloud, merge_samples
+from services.sampler.stages import FrameCloud
+
+log = logging.getLogger("sampler")
+
+STREAM_BUFFER = 128  # raw frames kept while a capture waits on the stream
+
+
+class SamplerService:
+    def __init__(self, bus: Bus, config: Config, query_timeout_s: float = 2.0,
+                 stream_timeout_s: float = 10.0):
+        self.bus, self.config = bus, config
+        self.keys = bus.keys
+        self.query_timeout_s = query_timeout_s
+        self.stream_timeout_s = stream_timeout_s
+        self._cloud_pub = bus.publisher(self.keys.cloud, PointCloud)
+        self._debug_pubs: dict[str, object] = {}
+        self._cond = threading.Condition()
+        self._waiting = 0
+        self._received = 0  # frames seen on the stream while some capture waited
+        self._stream: collections.deque = collections.deque(maxlen=STREAM_BUFFER)
+        self.captures = 0
+
+    def start(self) -> None:
+        self.bus.subscribe_raw(self.keys.camera_frame("*"), self._on_frame, stream=True,
+                               queue_size=STREAM_BUFFER)
+        self.bus.subscribe(self.keys.capture, CaptureRequest, self._on_capture)
+
+    def stop(self) -> None:
+        with self._cond:
+            self._cond.notify_all()
+
+    # -- frames
+
+    def _on_frame(self, item: tuple[str, bytes, object]) -> None:
+        key, payload, _ = item
+        with self._cond:
+            if self._waiting:
+                self._stream.append((self._received, key, payload))
+                self._received += 1
+                self._cond.notify_all()
+
+    def acquire(self, request: CaptureRequest) -> Iterator[tuple[RgbdFrame, str]]:
+        """`samples` consecutive frames as they arrive: from the camera's query, else (no
+        camera answers, e.g. an MCAP replay) the next ones on the stream."""
+        with self._cond:
+            self._waiting += 1
+            first = self._received
+        try:
+            got = 0
+            try:
+                for frame in self._query(request):
+                    got += 1
+                    yield frame, "query"
+                    if got == request.samples:
+                        return
+            except BusError as exc:
+                if got:
+                    raise PerceptionError(f"camera query failed after {got} frames: {exc}") \
+                        from None
+                log.info("capture %s: %s; taking frames from the stream", request.request_id,
+                         exc)
+            if got:
+                raise PerceptionError(f"the camera sent {got} of {request.samples} frames")
+            for frame in self._from_stream(request, first):
+                yield frame, "stream"
+        finally:
+            with self._cond:
+                self._waiting -= 1
+                if not self._waiting:
+                    self._stream.clear()
+
+    def _query(self, request: CaptureRequest) -> Iterator[RgbdFrame]:
+        """Like `Bus.query`, but yields each frame on arrival so it is processed while the
+        camera takes the next."""
+        key = self.keys.camera_frames_query(request.camera_id)
+        timeout = self.query_timeout_s + 2.0 * request.samples / self.config.camera.fps
+        replies = self.bus.session.get(key, payload=request.encode(), timeout=timeout,
+                                       consolidation=zenoh.ConsolidationMode.NONE,
+                                       target=zenoh.QueryTarget.ALL)
+        got = 0
+        for reply in replies:
+            if reply.ok is None:
+                raise BusError(f"{key}: {reply.err.payload.to_bytes().decode(errors='replace')}")
+            try:
+                frame = RgbdFrame.decode(reply.ok.payload.to_bytes())
+            except MessageError as exc:
+                raise PerceptionError(f"a frame from {key} does not decode: {exc}") from None
+            got += 1
+            yield frame
+        if not got:
+            raise BusError(f"{key}: no reply within {timeout:.1f} s")
+
+    def _from_stream(self, request: CaptureRequest, first: int) -> Iterator[RgbdFrame]:
+        key = self.keys.camera_frame(request.camera_id)
+        fps = self.config.camera.fps
+        deadline = time.monotonic() + self.stream_timeout_s + request.samples / fps
+        taken = 0
+        while taken < request.samples:
+            with self._cond:
+                while True:
+                    mine = [(i, p) for i, k, p in self._stream if i >= first and k == key]
+                    if mine or time.monotonic() >= deadline:
+                        break
+                    self._cond.wait(max(0.0, deadline - time.monotonic()))
+            if not mine:
+                raise PerceptionError(f"got {taken} of {request.samples} frames from {key} "
+                                      f"within {self.stream_timeout_s:.0f} s (no camera?)")
+            index, payload = mine[0]
+            first = index + 1
+            taken += 1
+            try:
+                yield RgbdFrame.decode(payload)
+            except MessageError as exc:
+                raise PerceptionError(f"a frame on {key} does not decode: {exc}") from None
+
+    # -- captures
+
+    def _on_capture(self, request: CaptureRequest) -> None:
+        t0 = time.perf_counter()
+        params = self.config.pipeline
+        timings = Timings()
+        frames: list[RgbdFrame] = []
+        clouds: list[FrameCloud] = []
+        source = ""
+        try:
+            for frame, source in self.acquire(request):
+                t_last = time.perf_counter()
+                frames.append(frame)
+                clouds.append(frame_cloud(frame, params, timings))
+            if not frames:
+                raise PerceptionError("no frames")
+            cloud = self.merged(request, frames, clouds, timings)
+        except PerceptionError as exc:
+            self.bus.report_error(self.keys.capture, str(exc), request.request_id)
+            return
+        cloud.timings_ms["after_last_frame"] = round((time.perf_counter() - t_last) * 1e3, 3)
+        self._cloud_pub.put(cloud)
+        self.captures += 1
+        log.info("capture %s: %d frames from the %s in %.0f ms; merged %d points of samples "
+                 "%s (counts %s), %.1f ms after the last frame", request.request_id,
+                 len(frames), source, (t_last - t0) * 1e3, len(cloud.points),
+                 cloud.kept_samples, cloud.sample_counts, cloud.timings_ms["after_last_frame"])
+
+    def process(self, request: CaptureRequest, frames: list[RgbdFrame]) -> PointCloud:
+        """Frames already at hand -> the merged cloud (what a capture does, minus the bus)."""
+        timings = Timings()
+        clouds = [frame_cloud(f, self.config.pipeline, timings) for f in frames]
+        return self.merged(request, frames, clouds, timings)
+
+    def merged(self, request: CaptureRequest, frames: list[RgbdFrame], clouds: list[FrameCloud],
+               timings: Timings) -> PointCloud:
+        params = self.config.pipeline
+        sample = merge_samples(frames, clouds, params, timings)
+        if params.debug:
+            for i, c in enumerate(clouds):
+                self._debug(request, f"cropped_{i}", c.points, sample.viewpoint)
+        return PointCloud(request_id=request.request_id, label="merged",
+                          points=sample.points, colors=sample.colors,
+                          viewpoint=sample.viewpoint, view_axis=sample.view_axis,
+                          sample_counts=sample.sample_counts, kept_samples=sample.kept_samples,
+                          session_id=request.session_id, iteration=request.iteration,
+                          timings_ms={k: round(v, 3) for k, v in timings.items()})
+
+    def _debug(self, request: CaptureRequest, stage: str, points: np.ndarray,
+               viewpoint: np.ndarray) -> None:
+        pub = self._debug_pubs.get(stage)
+        if pub is None:
+            pub = self._debug_pubs[stage] = self.bus.publisher(self.keys.debug(stage), PointCloud)
+        pub.put(PointCloud(request_id=request.request_id, label=stage, points=points,
+                           viewpoint=viewpoint, session_id=request.session_id,
+                           iteration=request.iteration))
+
+
+def _arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--query-timeout", type=float, default=2.0, metavar="S",
+                        help="wait this long for the camera's frames before using the stream")
+
+
+def main(argv: list[str] | None = None) -> int:
+    return service_main("sampler",
+                        lambda bus, config, args: SamplerService(bus, config, args.query_timeout),
+                        argv, _arguments, description=__doc__)

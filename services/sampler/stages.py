@@ -1,0 +1,134 @@
+"""The sampler's stages (Alg. 1 steps 3 and 4): depth frame -> cropped world cloud, vote, merge.
+
+Each stage is a plain function over numpy arrays, run once per frame or once per capture:
+
+    flying_pixel_mask -> depth_to_points -> crop_cloud (trim_base, robot shadow) per frame
+    select_by_count_histogram over the per-frame point counts, then merge_clouds
+
+Crop semantics (the original's bounding-box crop): the robot-shadow crop removes
+`offset_y` / `offset_z` from the far (maximum) y / z edge of the frame's cloud, where the
+edge is measured on the depth-truncated cloud *before* the ground is trimmed, i.e. at the
+edge of the field of view where the arm's shadow falls, not at the object's own edge.
+`trim_base` then drops everything less than that height above the ground plane z = 0.
+`manual_offset` widens (or, negative, narrows) the depth truncation `depth_trunc`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class FrameCloud:
+    """One frame turned into a world-frame cloud, with the counts after each stage."""
+
+    points: np.ndarray  # (N, 3) float32, world frame
+    colors: np.ndarray  # (N, 3) uint8
+    valid_pixels: int  # pixels with a depth return inside the truncation
+    flying_pixels: int  # of those, dropped at depth discontinuities
+
+
+def flying_pixel_mask(depth_m: np.ndarray, jump_m: float) -> np.ndarray:
+    """True where a pixel's depth jumps by more than `jump_m` to a 4-neighbour with a return.
+
+    Stereo and ToF sensors interpolate across an occlusion edge, leaving "flying" points in
+    mid-air between foreground and background. Those points, not truly hidden ones, are what
+    hidden point removal catches on a single-viewpoint cloud; a per-frame discontinuity mask
+    catches them for a few milliseconds instead of seconds.
+    """
+    z = depth_m
+    valid = z > 0
+    flying = np.zeros(z.shape, dtype=bool)
+    for a, b in (((slice(None), slice(1, None)), (slice(None), slice(None, -1))),
+                 ((slice(1, None), slice(None)), (slice(None, -1), slice(None)))):
+        both = valid[a] & valid[b]
+        jump = both & (np.abs(z[a] - z[b]) > jump_m)
+        # Only the farther of the two pixels floats: the nearer one is the true edge.
+        far_a = jump & (z[a] > z[b])
+        flying[a] |= far_a
+        flying[b] |= jump & ~far_a
+    return flying
+
+
+def depth_to_points(depth: np.ndarray, K: np.ndarray, depth_scale: float,
+                    T_world_camera: np.ndarray, depth_trunc: float,
+                    flying_jump_m: float | None = None,
+                    color: np.ndarray | None = None) -> FrameCloud:
+    """Back-project a uint16 depth image (0: no return) into world-frame points.
+
+    Depths beyond `depth_trunc` metres are dropped, as are flying pixels when
+    `flying_jump_m` is given. Vectorised over the whole image.
+    """
+    if depth.ndim != 2:
+        raise ValueError(f"depth must be a 2-D image, got shape {depth.shape}")
+    if depth_trunc <= 0:
+        raise ValueError(f"depth_trunc must be positive, got {depth_trunc}")
+    z = depth.astype(np.float32) * np.float32(depth_scale)
+    z[z > depth_trunc] = 0.0
+    valid = z > 0
+    n_valid = int(np.count_nonzero(valid))
+    n_flying = 0
+    if flying_jump_m is not None and n_valid:
+        flying = flying_pixel_mask(z, flying_jump_m) & valid
+        n_flying = int(np.count_nonzero(flying))
+        valid &= ~flying
+    v, u = np.nonzero(valid)
+    zv = z[v, u]
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    cam = np.empty((len(zv), 3), dtype=np.float32)
+    cam[:, 0] = (u - cx) * zv / fx
+    cam[:, 1] = (v - cy) * zv / fy
+    cam[:, 2] = zv
+    R = T_world_camera[:3, :3].astype(np.float32)
+    t = T_world_camera[:3, 3].astype(np.float32)
+    points = cam @ R.T + t
+    colors = (color[v, u] if color is not None
+              else np.zeros((len(zv), 3), dtype=np.uint8))
+    return FrameCloud(points=points, colors=colors, valid_pixels=n_valid, flying_pixels=n_flying)
+
+
+def crop_mask(points: np.ndarray, trim_base: float, offset_y: float,
+              offset_z: float) -> np.ndarray:
+    """Points kept by the ground trim and the robot-shadow crop (see the module docstring)."""
+    if len(points) == 0:
+        return np.zeros(0, dtype=bool)
+    y, z = points[:, 1], points[:, 2]
+    keep = z >= trim_base
+    if offset_y > 0:
+        keep &= y <= y.max() - offset_y
+    if offset_z > 0:
+        keep &= z <= z.max() - offset_z
+    return keep
+
+
+def select_by_count_histogram(counts: list[int] | np.ndarray,
+                              bins: int | None = None) -> list[int]:
+    """Indices of the samples whose point counts fall in the most common histogram bin.
+
+    Alg. 1 step 4: a majority vote that drops samples the sensor got badly (strobe light,
+    dropouts). `bins` defaults to ceil(s / 3); ties go to the bin of larger counts, the
+    more complete clouds.
+    """
+    counts = np.asarray(counts, dtype=np.int64)
+    if counts.ndim != 1 or len(counts) == 0:
+        raise ValueError("need at least one sample count")
+    bins = bins if bins is not None else math.ceil(len(counts) / 3)
+    if bins < 1:
+        raise ValueError(f"bins must be at least 1, got {bins}")
+    hist, edges = np.histogram(counts, bins=bins)
+    best = len(hist) - 1 - int(np.argmax(hist[::-1]))
+    # np.histogram's last bin is closed on the right; the others are half-open.
+    which = np.clip(np.searchsorted(edges, counts, side="right") - 1, 0, bins - 1)
+    return [int(i) for i in np.flatnonzero(which == best)]
+
+
+def merge_clouds(clouds: list[FrameCloud], kept: list[int]) -> tuple[np.ndarray, np.ndarray]:
+    """Concatenate the kept samples' points and colours."""
+    if not kept:
+        return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8)
+    points = np.concatenate([clouds[i].points for i in kept])
+    colors = np.concatenate([clouds[i].colors for i in kept])
+    return points, colors
