@@ -141,3 +141,17 @@ def test_stats_and_bad_input():
         SurfaceScorer(o3d.geometry.TriangleMesh())
     with pytest.raises(ValueError, match="N x 7"):
         SurfaceScorer(rectangle(np.eye(3), ORIGIN, 0.1, 0.1)).axis_errors(np.zeros((3, 5)), 0.25)
+
+
+def test_smooth_normals_follow_a_tessellated_sphere(start_camera):
+    centre, radius = np.array([0.45, 0.0, 0.17]), 0.12
+    sphere = o3d.geometry.TriangleMesh.create_sphere(radius, resolution=30)
+    sphere.translate(centre)
+    rng = np.random.default_rng(4)
+    d = rng.normal(size=(40, 3))
+    d[:, 2] = np.abs(d[:, 2]) + 0.5  # the upper half, which the arm can see
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    T = camera_transforms(centre + radius * d, d, Z_OFFSET)  # along the true sphere normal
+    faceted = SurfaceScorer(sphere).axis_errors(T, Z_OFFSET).normal_error_deg
+    smooth = SurfaceScorer(sphere, smooth_normals=True).axis_errors(T, Z_OFFSET).normal_error_deg
+    assert np.median(smooth) < 0.5 < np.median(faceted)

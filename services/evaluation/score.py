@@ -9,7 +9,10 @@ Per target the optical axis is cast onto the true surface (open3d RaycastingScen
   sees inside its image, unoccluded, within 30 deg of the surface normal and at a
   distance within z_offset +- 5 cm. The surface is sampled uniformly by area, so sample
   fractions are area fractions.
-Mesh normals may face either way (open sheets), so angles use the unsigned normal.
+Mesh normals may face either way (open sheets), so angles use the unsigned normal. The
+true normal is the hit triangle's; with `smooth_normals` it is the mesh's vertex normals
+interpolated at the hit, for tessellated smooth objects (a sphere's facets otherwise add
+about half a facet angle of error).
 A RaycastingScene is not thread-safe: one `SurfaceScorer` per thread.
 """
 
@@ -103,7 +106,8 @@ class SurfaceScorer:
     """The object's true surface (plus occluding meshes) ready for ray casting."""
 
     def __init__(self, mesh: o3d.geometry.TriangleMesh,
-                 occluders: list[o3d.geometry.TriangleMesh] | None = None):
+                 occluders: list[o3d.geometry.TriangleMesh] | None = None,
+                 smooth_normals: bool = False):
         self.vertices = np.asarray(mesh.vertices, dtype=float)
         self.triangles = np.asarray(mesh.triangles, dtype=np.int64)
         if len(self.triangles) == 0:
@@ -114,25 +118,39 @@ class SurfaceScorer:
         if not self.areas.sum() > 0:
             raise ValueError("object mesh has zero surface area")
         self.normals = cross / np.maximum(2.0 * self.areas, 1e-300)[:, None]
+        self.vertex_normals: np.ndarray | None = None
+        if smooth_normals:
+            smooth = o3d.geometry.TriangleMesh(mesh)
+            smooth.compute_vertex_normals()
+            self.vertex_normals = np.asarray(smooth.vertex_normals, dtype=float)
         self.scene = o3d.t.geometry.RaycastingScene()
         self.object_id = self.scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
         for other in occluders or []:
             self.scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(other))
 
     def cast(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, ...]:
-        """First hits: (t_hit in units of |direction|, geometry ids, triangle ids)."""
+        """First hits: t_hit (units of |direction|), geometry ids, triangle ids, barycentric uv."""
         rays = np.concatenate([origins, directions], axis=1).astype(np.float32)
         out = self.scene.cast_rays(o3d.core.Tensor(rays))
         return (out["t_hit"].numpy().astype(float), out["geometry_ids"].numpy(),
-                out["primitive_ids"].numpy().astype(np.int64))
+                out["primitive_ids"].numpy().astype(np.int64),
+                out["primitive_uvs"].numpy().astype(float))
+
+    def normals_at(self, triangle: np.ndarray, uv: np.ndarray) -> np.ndarray:
+        """Unit true normals at hits: the triangle's, or interpolated vertex normals."""
+        if self.vertex_normals is None:
+            return self.normals[triangle]
+        w = np.c_[1.0 - uv.sum(axis=1), uv]
+        n = np.einsum("nk,nkj->nj", w, self.vertex_normals[self.triangles[triangle]])
+        return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
     def axis_errors(self, camera_poses: np.ndarray, z_offset: float) -> AxisErrors:
         T = as_transforms(camera_poses)
         origin, axis = T[:, :3, 3], T[:, :3, 2]
         axis = axis / np.linalg.norm(axis, axis=1, keepdims=True)
-        t_hit, geometry, triangle = self.cast(origin, axis)
+        t_hit, geometry, triangle, uv = self.cast(origin, axis)
         hit = np.isfinite(t_hit) & (geometry == self.object_id)
-        n = self.normals[np.where(hit, triangle, 0)]
+        n = self.normals_at(np.where(hit, triangle, 0), uv)
         cos = np.abs(np.sum(n * axis, axis=1))
         normal_error = np.where(hit, np.degrees(np.arccos(np.clip(cos, 0.0, 1.0))), 90.0)
         standoff = np.where(hit, 1e3 * np.abs(t_hit - z_offset), np.nan)
@@ -167,7 +185,7 @@ class SurfaceScorer:
             return np.zeros(0, dtype=bool)
         seg = points - origin
         length = np.linalg.norm(seg, axis=1)
-        t_hit, _, _ = self.cast(np.broadcast_to(origin, seg.shape), seg)
+        t_hit = self.cast(np.broadcast_to(origin, seg.shape), seg)[0]
         return t_hit >= 1.0 - OCCLUSION_TOLERANCE_M / np.maximum(length, 1e-9)
 
     def visible_from(self, T_world_camera: np.ndarray, points: np.ndarray,
@@ -216,10 +234,10 @@ def score_path(mesh: o3d.geometry.TriangleMesh, camera_poses: np.ndarray, z_offs
                T_world_start_camera: np.ndarray,
                occluders: list[o3d.geometry.TriangleMesh] | None = None,
                camera: CameraModel | None = None, samples: int = 20000,
-               seed: int = 0) -> dict:
+               seed: int = 0, smooth_normals: bool = False) -> dict:
     """Every figure of issue 9 that depends only on the path and the true surface."""
     t0 = time.perf_counter()
-    scorer = SurfaceScorer(mesh, occluders)
+    scorer = SurfaceScorer(mesh, occluders, smooth_normals)
     n = len(camera_poses)
     if n:
         axis = scorer.axis_errors(camera_poses, z_offset)
