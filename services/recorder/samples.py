@@ -8,6 +8,8 @@ Used by the recorder, replay, export and viewer tests and by the benchmark.
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from common import messages as m
@@ -67,11 +69,11 @@ def _quat_from_z(z_axes: np.ndarray) -> np.ndarray:
 
 
 def session_messages(keys: Keys, request_id: str = "req-1", session_id: str = "session-1",
-                     t0: float = 1_700_000_000.0) -> list[tuple[str, m.Message]]:
-    """Every message type once (frames and joint states a few times), stamped from t0."""
+                     t0: float | None = None) -> list[tuple[str, m.Message]]:
+    """Every message type once (frames and joint states a few times), stamped from t0 (now)."""
     points, normals = sheet()
     out: list[tuple[str, m.Message]] = []
-    t = t0
+    t = time.time() if t0 is None else t0
 
     def tick(dt: float = 0.05) -> float:
         nonlocal t

@@ -1,0 +1,3 @@
+from services.viewer.service import main
+
+raise SystemExit(main())

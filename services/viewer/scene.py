@@ -1,0 +1,295 @@
+"""Messages to Rerun, one plain function per message type, shared by live and file modes.
+
+Everything is logged in the world frame (`world/...`, the robot base at the origin) on
+the `stamp` timeline, taken from the message's own stamp (its receipt or log time when
+it has none). Entities:
+
+    world/robot            the Panda from its URDF; joints animated by JointState
+    world/camera           pinhole + pose of the latest frame, its colour and depth images
+    world/cloud            the sampler's merged cloud
+    world/clusters         DBSCAN clusters coloured by id (noise grey), boxes per cluster
+    world/profiles         profiles as line strips, and their points
+    world/targets          target camera poses (arrows along the optical axis), the path
+    world/plan             planned targets: reachable green, unreachable red
+    world/debug/<stage>    intermediate clouds (debug mode only)
+    timings/<type>/<stage> every timings_ms entry as a scalar
+    logs/...               errors, session status, commands and results as text
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Callable
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from common import messages as m
+from common.geometry import pose7_to_matrix
+from common.keys import Keys
+from common.robot import ARM_JOINTS, CAMERA_FRAME, TCP_FRAME, urdf_path
+
+log = logging.getLogger(__name__)
+
+TIMELINE = "stamp"
+REACHABLE = (40, 200, 80)
+UNREACHABLE = (230, 50, 50)
+NOISE = (120, 120, 120)
+TARGET_ARROW_M = 0.05
+ROBOT_ENTITY = "world/robot"
+JOINTS_ENTITY = "world/robot/joint_transforms"
+# Named frames of the URDF are tied to the world entity's frame here.
+WORLD_FRAME = "tf#/world"
+
+
+# Twelve well separated colours (Tableau-like); cluster and profile ids cycle through them.
+PALETTE = np.array([
+    (31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
+    (140, 86, 75), (227, 119, 194), (188, 189, 34), (23, 190, 207), (174, 199, 232),
+    (255, 187, 120), (152, 223, 138)], dtype=np.uint8)
+
+
+def palette(ids: np.ndarray) -> np.ndarray:
+    """A colour per id, noise (negative ids) grey."""
+    ids = np.asarray(ids)
+    out = PALETTE[np.mod(ids, len(PALETTE))]
+    out[ids < 0] = NOISE
+    return out
+
+
+def blueprint() -> rrb.Blueprint:
+    """The default layout: the 3-D world, the camera images, timings and the logs."""
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial3DView(name="world", origin="/world"),
+            rrb.Vertical(
+                rrb.Horizontal(
+                    rrb.Spatial2DView(name="colour", origin="/world/camera",
+                                      contents=["/world/camera", "/world/camera/color"]),
+                    rrb.Spatial2DView(name="depth", origin="/world/camera",
+                                      contents=["/world/camera", "/world/camera/depth"]),
+                ),
+                rrb.TimeSeriesView(name="stage timings (ms)", origin="/timings"),
+                rrb.TextLogView(name="log", origin="/logs"),
+            ),
+            column_shares=[3, 2],
+        ),
+        collapse_panels=True,
+    )
+
+
+class Scene:
+    """Logs messages to one Rerun recording; holds what a message needs from earlier ones."""
+
+    def __init__(self, rec: rr.RecordingStream, keys: Keys, debug: bool = False,
+                 max_frame_hz: float = 5.0, robot: bool = True):
+        self.rec, self.keys, self.debug = rec, keys, debug
+        self.min_frame_dt = 1.0 / max_frame_hz if max_frame_hz > 0 else 0.0
+        self._last_frame_stamp = -np.inf
+        self._targets: dict[str, m.InspectionTargets] = {}
+        self._panda = None
+        self._urdf = None
+        self.logged: dict[str, int] = {}
+        self._handlers: dict[type, Callable] = {
+            m.RgbdFrame: log_rgbd_frame, m.CameraInfo: log_camera_info,
+            m.JointState: log_joint_state, m.PointCloud: log_point_cloud,
+            m.Clusters: log_clusters, m.Profiles: log_profiles,
+            m.InspectionTargets: log_targets, m.MotionPlan: log_motion_plan,
+            m.ErrorReport: log_error, m.SessionStatus: log_session_status,
+            m.MotionResult: log_motion_result, m.CaptureRequest: log_command,
+            m.ProfileRequest: log_command, m.MotionCommand: log_command,
+            m.SessionCommand: log_command,
+        }
+        if robot:
+            self.log_robot()
+
+    def log_robot(self) -> None:
+        self.rec.log_file_from_path(urdf_path(), entity_path_prefix=ROBOT_ENTITY, static=True)
+        self._urdf = rr.urdf.UrdfTree.from_file_path(urdf_path(), entity_path_prefix=ROBOT_ENTITY)
+        root = self._urdf.root_link().name
+        self.rec.log("world/robot_base", rr.Transform3D(parent_frame=WORLD_FRAME,
+                                                        child_frame=root), static=True)
+        self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+
+    @property
+    def urdf(self):
+        return self._urdf
+
+    def panda(self):
+        """placo's Panda, built on first use (only for plans without matching targets)."""
+        if self._panda is None:
+            from common.robot import PandaModel
+
+            self._panda = PandaModel()
+        return self._panda
+
+    def log(self, key: str, msg: m.Message, time_s: float) -> bool:
+        """Log one message; False when its type has nothing to show."""
+        handler = self._handlers.get(type(msg))
+        if handler is None:
+            return False
+        self.rec.set_time(TIMELINE, timestamp=getattr(msg, "stamp", time_s))
+        shown = handler(self, key, msg)
+        if shown is not False:
+            self.logged[msg.TYPE] = self.logged.get(msg.TYPE, 0) + 1
+            timings = getattr(msg, "timings_ms", None)
+            if timings:
+                log_timings(self, msg.TYPE, timings)
+        return shown is not False
+
+
+def log_timings(scene: Scene, type_name: str, timings: dict[str, float]) -> None:
+    for stage, value in timings.items():
+        scene.rec.log(f"timings/{type_name}/{stage}", rr.Scalars(float(value)))
+
+
+def log_rgbd_frame(scene: Scene, key: str, msg: m.RgbdFrame) -> bool:
+    if msg.stamp - scene._last_frame_stamp < scene.min_frame_dt:
+        return False  # a 30 fps stream would swamp the viewer; show a few per second
+    scene._last_frame_stamp = msg.stamp
+    T = msg.T_world_camera
+    scene.rec.log("world/camera", rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]),
+                  rr.Pinhole(image_from_camera=msg.K, width=msg.width, height=msg.height,
+                             camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.1))
+    scene.rec.log("world/camera/color", rr.Image(msg.color))
+    scene.rec.log("world/camera/depth", rr.DepthImage(msg.depth, meter=1.0 / msg.depth_scale))
+    return True
+
+
+def log_camera_info(scene: Scene, key: str, msg: m.CameraInfo) -> bool:
+    scene.rec.log("logs/camera", rr.TextLog(
+        f"{msg.camera_id}: {msg.model} {msg.width}x{msg.height} at {msg.fps:g} fps, "
+        f"depth {msg.depth_min_m:g}..{msg.depth_max_m:g} m", level=rr.TextLogLevel.DEBUG))
+    return True
+
+
+def log_joint_state(scene: Scene, key: str, msg: m.JointState) -> bool:
+    """Joint angles to the URDF's joint transforms (Rerun chains them to the links)."""
+    if scene.urdf is None:
+        return False
+    for name, value in zip(msg.names, msg.position):
+        joint = scene.urdf.get_joint_by_name(name)
+        if joint is not None and joint.joint_type != "fixed":
+            scene.rec.log(JOINTS_ENTITY, joint.compute_transform(float(value), clamp=True))
+    return True
+
+
+def log_point_cloud(scene: Scene, key: str, msg: m.PointCloud) -> bool:
+    stage_prefix = scene.keys.debug("")
+    if key.startswith(stage_prefix):
+        if not scene.debug:
+            return False
+        entity = f"world/debug/{key[len(stage_prefix):]}"
+    else:
+        entity = "world/cloud"
+    scene.rec.log(entity, rr.Points3D(msg.points, colors=msg.colors, radii=0.002))
+    scene.rec.log(f"{entity}/viewpoint", rr.Points3D([msg.viewpoint], radii=0.01,
+                                                     colors=[(255, 255, 255)]))
+    return True
+
+
+def log_clusters(scene: Scene, key: str, msg: m.Clusters) -> bool:
+    colors = palette(msg.labels)
+    scene.rec.log("world/clusters", rr.Points3D(msg.points, colors=colors, radii=0.003,
+                                                class_ids=msg.labels))
+    selected = np.isin(msg.ids, msg.selected)
+    box_colors = palette(msg.ids)
+    box_colors[selected] = (255, 255, 255)
+    scene.rec.log("world/clusters/boxes", rr.Boxes3D(
+        centers=msg.centroids, half_sizes=msg.extents / 2, colors=box_colors,
+        labels=[f"{i}{' (object)' if s else ''}: {n} pts"
+                for i, s, n in zip(msg.ids, selected, msg.sizes)]))
+    return True
+
+
+def _runs(ids: np.ndarray) -> list[np.ndarray]:
+    """Index arrays of the consecutive runs of equal ids (profiles are stored in order)."""
+    if len(ids) == 0:
+        return []
+    cuts = np.flatnonzero(np.diff(ids)) + 1
+    return np.split(np.arange(len(ids)), cuts)
+
+
+def log_profiles(scene: Scene, key: str, msg: m.Profiles) -> bool:
+    runs = _runs(msg.profile_ids)
+    ids = np.array([msg.profile_ids[r[0]] for r in runs], dtype=np.int32)
+    scene.rec.log("world/profiles", rr.LineStrips3D(
+        [msg.points[r] for r in runs], colors=palette(ids), radii=0.002,
+        labels=[f"profile {i} ({msg.axes[i]})" if i < len(msg.axes) else f"profile {i}"
+                for i in ids]))
+    scene.rec.log("world/profiles/points", rr.Points3D(msg.points, radii=0.004,
+                                                       colors=palette(msg.profile_ids)))
+    return True
+
+
+def _optical_axes(poses: np.ndarray) -> np.ndarray:
+    """The z axis (camera optical axis) of N xyz+xyzw poses, vectorised."""
+    x, y, z, w = poses[:, 3], poses[:, 4], poses[:, 5], poses[:, 6]
+    return np.column_stack([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)])
+
+
+def log_targets(scene: Scene, key: str, msg: m.InspectionTargets) -> bool:
+    scene._targets[msg.request_id] = msg
+    positions = msg.camera_poses[:, :3]
+    scene.rec.log("world/targets/poses", rr.Arrows3D(
+        origins=positions, vectors=_optical_axes(msg.camera_poses) * TARGET_ARROW_M,
+        colors=(250, 200, 40), radii=0.002,
+        labels=[str(i) for i in range(len(positions))]))
+    scene.rec.log("world/targets/path", rr.LineStrips3D([positions], colors=(250, 200, 40),
+                                                        radii=0.0015))
+    scene.rec.log("world/targets/surface", rr.Points3D(msg.surface_points, radii=0.003,
+                                                       colors=(250, 120, 40)))
+    return True
+
+
+def plan_positions(scene: Scene, msg: m.MotionPlan) -> np.ndarray:
+    """Where each planned target is: from its targets message, else forward kinematics."""
+    targets = scene._targets.get(msg.request_id)
+    if targets is not None and len(targets.camera_poses) == len(msg.q):
+        poses = targets.camera_poses if msg.frame == "camera" else targets.tcp_poses
+        return poses[:, :3]
+    frame = CAMERA_FRAME if msg.frame == "camera" else TCP_FRAME
+    panda = scene.panda()
+    return np.array([panda.fk(q, frame)[:3, 3] for q in msg.q]).reshape(-1, 3)
+
+
+def log_motion_plan(scene: Scene, key: str, msg: m.MotionPlan) -> bool:
+    positions = plan_positions(scene, msg)
+    colors = np.where(msg.reachable[:, None], REACHABLE, UNREACHABLE).astype(np.uint8)
+    scene.rec.log("world/plan/targets", rr.Points3D(
+        positions, colors=colors, radii=0.008,
+        labels=[r or "reachable" for r in msg.reasons]))
+    scene.rec.log("logs/motion", rr.TextLog(
+        f"plan {msg.request_id}: {int(msg.reachable.sum())}/{len(msg.reachable)} reachable, "
+        f"cycle {msg.cycle_time_s:.2f} s", level=rr.TextLogLevel.INFO))
+    return True
+
+
+def log_error(scene: Scene, key: str, msg: m.ErrorReport) -> bool:
+    scene.rec.log("logs/errors", rr.TextLog(f"{msg.service} on {msg.key}: {msg.reason}",
+                                            level=rr.TextLogLevel.ERROR))
+    return True
+
+
+def log_session_status(scene: Scene, key: str, msg: m.SessionStatus) -> bool:
+    level = rr.TextLogLevel.ERROR if msg.state == "failed" else rr.TextLogLevel.INFO
+    scene.rec.log("logs/session", rr.TextLog(
+        f"[{msg.state}] {msg.step} {msg.progress:.0%} {msg.message}".rstrip(), level=level))
+    return True
+
+
+def log_motion_result(scene: Scene, key: str, msg: m.MotionResult) -> bool:
+    level = rr.TextLogLevel.INFO if msg.status == "completed" else rr.TextLogLevel.WARN
+    scene.rec.log("logs/motion", rr.TextLog(
+        f"{msg.command} {msg.status}: {msg.executed_targets}/{msg.total_targets} targets in "
+        f"{msg.duration_s:.1f} s {msg.reason}".rstrip(), level=level))
+    return True
+
+
+def log_command(scene: Scene, key: str, msg: m.Message) -> bool:
+    suffix = key[len(scene.keys.prefix) + 1:]
+    scene.rec.log("logs/commands", rr.TextLog(f"{suffix}: {msg.TYPE} "
+                                              f"{getattr(msg, 'request_id', '')}",
+                                              level=rr.TextLogLevel.DEBUG))
+    return True
