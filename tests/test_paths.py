@@ -113,7 +113,8 @@ def test_cli_show_import_export_offset_append(tmp_path, plane_path, capsys):
     npy = tmp_path / "orig.npy"
     np.save(npy, plane_path.targets.tcp_poses)
     assert cli.main(["import", str(npy), str(tmp_path / "a.npz")]) == 0
-    assert cli.main(["offset", str(tmp_path / "a.npz"), str(tmp_path / "b.npz"), "--z", "0.05"]) == 0
+    assert cli.main(["offset", str(tmp_path / "a.npz"), str(tmp_path / "b.npz"),
+                     "--z", "0.05"]) == 0
     assert cli.main(["append", str(tmp_path / "a.npz"), str(tmp_path / "b.npz"),
                      "-o", str(tmp_path / "ab.npz")]) == 0
     assert cli.main(["export", str(tmp_path / "ab.npz"), str(tmp_path / "ab.npy")]) == 0

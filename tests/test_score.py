@@ -135,7 +135,8 @@ def test_occluders_hide_the_surface(start_camera):
 
 
 def test_stats_and_bad_input():
-    assert stats(np.array([1.0, 2.0, 3.0])) == {"median": 2.0, "p95": pytest.approx(2.9), "max": 3.0}
+    assert stats(np.array([1.0, 2.0, 3.0])) == {"median": 2.0, "p95": pytest.approx(2.9),
+                                                "max": 3.0}
     assert stats(np.zeros(0)) == {"median": 0.0, "p95": 0.0, "max": 0.0}
     with pytest.raises(ValueError, match="no triangles"):
         SurfaceScorer(o3d.geometry.TriangleMesh())

@@ -89,7 +89,8 @@ def test_roll_is_consistent_without_flips():
     assert step[same_profile].max() < 10.0  # neighbours on a profile: small roll changes
     assert step.max() < 45.0  # between profiles too: never a flip
     # the roll is a function of the normal alone: equal normals give equal rotations
-    R = camera_rotations(np.array([[0.3, 0.1, 0.9], [0.3, 0.1, 0.9]]) / np.linalg.norm([0.3, 0.1, 0.9]))
+    n = np.array([0.3, 0.1, 0.9]) / np.linalg.norm([0.3, 0.1, 0.9])
+    R = camera_rotations(np.array([n, n]))
     assert np.allclose(R[0], R[1])
     assert np.allclose(R @ np.swapaxes(R, 1, 2), np.eye(3), atol=1e-12)
 
@@ -167,7 +168,8 @@ def test_serpentine_beats_profile_by_profile():
     assert rows.path_length_m - snake.path_length_m > 4 * 0.2
     # the direction alternates: each profile starts where the previous one ended
     starts = [np.flatnonzero(snake.profile_ids == k)[0] for k in range(1, 5)]
-    jumps = np.linalg.norm(snake.surface_points[starts] - snake.surface_points[np.array(starts) - 1], axis=1)
+    starts = np.array(starts)
+    jumps = np.linalg.norm(snake.surface_points[starts] - snake.surface_points[starts - 1], axis=1)
     assert jumps.max() < 0.06
     assert ordering.path_length(np.array([[0, 0, 0], [3.0, 4, 0], [3, 4, 1]])) == 6.0
 

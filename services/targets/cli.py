@@ -68,7 +68,8 @@ def main(argv: list[str] | None = None) -> int:
             out = paths.export_original(args.npy, saved, frame=args.frame)
             print(f"exported {len(saved)} {args.frame} poses to {out}")
         elif args.action == "offset":
-            saved = paths.offset_path(paths.load_path(args.file), np.array([args.x, args.y, args.z]))
+            offset = np.array([args.x, args.y, args.z])
+            saved = paths.offset_path(paths.load_path(args.file), offset)
             out = paths.save_path(args.out, saved)
             print(f"wrote {len(saved)} targets moved by ({args.x}, {args.y}, {args.z}) m to {out}")
         else:

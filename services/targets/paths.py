@@ -89,7 +89,8 @@ def load_path(path: str | Path) -> SavedPath:
     n = len(arrays["camera_poses"])
     for name, width in ARRAYS.items():
         if arrays[name].shape != (n, width):
-            raise PathFileError(f"{path}: {name} has shape {arrays[name].shape}, not ({n}, {width})")
+            raise PathFileError(f"{path}: {name} has shape {arrays[name].shape}, "
+                                f"not ({n}, {width})")
         if not np.isfinite(arrays[name]).all():
             raise PathFileError(f"{path}: {name} contains NaN or infinite values")
     if arrays["profile_ids"].shape != (n,):
