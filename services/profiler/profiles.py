@@ -1,8 +1,9 @@
 """Profiles of the object cluster: slices of width `spacing`, in the original's six modes + auto.
 
 Vocabulary. A profile of axis "x" is the slice across x: the slab of points whose x lies in
-`[x0 + i * spacing, x0 + (i + 1) * spacing)` for slice index i counted from the object's
-smallest x; it runs along y (and z) over the surface. Axis "y" likewise. Modes:
+`[x0 + i * spacing, x0 + (i + 1) * spacing)`, x0 the voxel-grid plane at or below the
+object's smallest x, so a slab is one layer of the voxel grid; it runs along y (and z)
+over the surface. Axis "y" likewise. Modes:
 
     centre-x, centre-y       the slice through the middle of the object's extent
     multi-x, multi-y         every slice along the axis (empty ones skipped)
@@ -16,7 +17,8 @@ end); it is flattened on its thinnest axis, the slab axis, whose extent is `spac
 construction, onto the slab's mid-plane; ordered along the surface: by geodesic distance
 along the minimum spanning tree of its points from one end of the tree's longest path,
 which follows a curved or closed section around instead of sorting by one coordinate;
-and resampled every `spacing` of arc length along that order. Profiles start at the end of smaller running
+smoothed by a 3-point moving average along that order (noise doubles samples across the
+surface); and resampled every `spacing` of arc length. Profiles start at the end of smaller running
 coordinate (smaller y for axis "x").
 
 Auto (the thesis): the spread (standard deviation) of the normals' angles to the x axis and
@@ -39,6 +41,7 @@ from scipy.spatial.distance import cdist
 AXES = {"x": 0, "y": 1}
 MODES = ("centre-x", "centre-y", "multi-x", "multi-y", "specific-x:I,J,...",
          "specific-y:I,J,...", "auto")
+SMOOTHING = 3  # points in the moving average along a section before resampling
 _MODE = re.compile(r"^(centre|multi)-([xy])$|^specific-([xy]):(\d+(?:,\d+)*)$|^auto$")
 
 
@@ -81,36 +84,40 @@ def auto_axis(normals: np.ndarray) -> str:
     return "x" if spread_y >= spread_x else "y"
 
 
-def slice_count(points: np.ndarray, axis: str, spacing: float) -> int:
-    """Number of slices of width `spacing` across the points' extent along `axis`."""
-    extent = float(np.ptp(points[:, AXES[axis]]))
-    return max(1, math.ceil(extent / spacing - 1e-9))
+def slice_origin(points: np.ndarray, axis: str, spacing: float) -> float:
+    """Where slice 0 starts: the voxel-grid plane at or below the object's smallest coordinate,
+    so that each slice holds exactly one layer of the (world-anchored) voxel grid."""
+    return math.floor(float(points[:, AXES[axis]].min()) / spacing) * spacing
 
 
 def slice_indices(points: np.ndarray, axis: str, spacing: float) -> np.ndarray:
-    """Each point's slice index along `axis` (the last slice holds the maximum)."""
+    """Each point's slice index along `axis`."""
     c = points[:, AXES[axis]]
-    n = slice_count(points, axis, spacing)
-    return np.clip(np.floor((c - c.min()) / spacing).astype(np.int64), 0, n - 1)
+    return np.floor((c - slice_origin(points, axis, spacing)) / spacing + 1e-9).astype(np.int64)
+
+
+def slice_count(points: np.ndarray, axis: str, spacing: float) -> int:
+    """Number of slices of width `spacing` across the points' extent along `axis`."""
+    return int(slice_indices(points, axis, spacing).max()) + 1
 
 
 def centre_index(points: np.ndarray, axis: str, spacing: float) -> int:
+    """The slice holding the middle of the extent."""
     c = points[:, AXES[axis]]
     mid = (c.min() + c.max()) / 2.0
-    return min(int((mid - c.min()) // spacing), slice_count(points, axis, spacing) - 1)
+    return int(np.floor((mid - slice_origin(points, axis, spacing)) / spacing + 1e-9))
 
 
-def order_along_surface(points: np.ndarray, running: int) -> tuple[np.ndarray, np.ndarray]:
-    """Order of the points along the section and their distance along it from the start.
+def order_along_surface(points: np.ndarray, running: int) -> np.ndarray:
+    """Order of the points along the section.
 
-    The order is by geodesic distance along the points' minimum spanning tree from one end
-    of the tree's longest path, so a curved or closed section is followed around, and a
-    point on a short side branch (noise) falls in place. The distance is measured along
-    the lightly smoothed ordered points.
+    By geodesic distance along the points' minimum spanning tree from one end of the tree's
+    longest path, so a curved or closed section is followed around and a point on a short
+    side branch (noise) falls in place; the path starts at the end of smaller `running`
+    coordinate.
     """
     if len(points) < 3:
-        order = np.argsort(points[:, running], kind="stable")
-        return order, _smoothed_length(points[order])
+        return np.argsort(points[:, running], kind="stable")
     tree = minimum_spanning_tree(cdist(points, points))
     from_any = dijkstra(tree, directed=False, indices=0)
     end_a = int(np.argmax(from_any))
@@ -118,23 +125,19 @@ def order_along_surface(points: np.ndarray, running: int) -> tuple[np.ndarray, n
     end_b = int(np.argmax(from_a))
     if points[end_b, running] < points[end_a, running]:
         from_a = dijkstra(tree, directed=False, indices=end_b)
-    order = np.argsort(from_a, kind="stable")
-    return order, _smoothed_length(points[order])
+    return np.argsort(from_a, kind="stable")
 
 
-def _smoothed_length(ordered: np.ndarray, window: int = 5) -> np.ndarray:
-    """Cumulative length along a moving average of the ordered points: doubled samples
-    across the surface's thickness (noise, two voxel layers) would otherwise add a zig-zag."""
+def smooth_along(ordered: np.ndarray, window: int = SMOOTHING) -> np.ndarray:
+    """Moving average of ordered points (ends kept in place): samples doubled across the
+    surface's thickness (noise straddling a voxel layer) would otherwise zig-zag."""
     if len(ordered) <= window:
-        smooth = ordered
-    else:
-        pad = window // 2
-        padded = np.concatenate([np.repeat(ordered[:1], pad, 0), ordered,
-                                 np.repeat(ordered[-1:], pad, 0)])
-        kernel = np.ones(window) / window
-        smooth = np.stack([np.convolve(padded[:, j], kernel, mode="valid") for j in range(3)], 1)
-    gaps = np.linalg.norm(np.diff(smooth, axis=0), axis=1)
-    return np.concatenate([[0.0], np.cumsum(gaps)])
+        return ordered
+    pad = window // 2
+    padded = np.concatenate([np.repeat(ordered[:1], pad, 0), ordered,
+                             np.repeat(ordered[-1:], pad, 0)])
+    kernel = np.ones(window) / window
+    return np.stack([np.convolve(padded[:, j], kernel, mode="valid") for j in range(3)], 1)
 
 
 def build_profile(points: np.ndarray, normals: np.ndarray, axis: str, index: int,
@@ -151,15 +154,17 @@ def build_profile(points: np.ndarray, normals: np.ndarray, axis: str, index: int
     if len(flat) < 2:
         raise ProfileError(f"profile {axis}{index} has {len(flat)} point(s) after trimming; "
                            f"need at least 2")
-    order, along = order_along_surface(flat, running)
-    flat, flat_normals = resample_along(flat[order], normals[order], along, spacing)
+    order = order_along_surface(flat, running)
+    flat, flat_normals = resample_along(smooth_along(flat[order]), normals[order], spacing)
     return Profile(axis=axis, slice_index=index, points=flat, normals=flat_normals)
 
 
-def resample_along(points: np.ndarray, normals: np.ndarray, along: np.ndarray,
+def resample_along(points: np.ndarray, normals: np.ndarray,
                    spacing: float) -> tuple[np.ndarray, np.ndarray]:
-    """Points every `spacing` of distance `along` the ordered section (both ends kept),
+    """Points every `spacing` of arc length along an ordered polyline (both ends kept),
     normals interpolated and renormalised."""
+    gaps = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    along = np.concatenate([[0.0], np.cumsum(gaps)])
     count = max(2, int(round(along[-1] / spacing)) + 1)
     at = np.linspace(0.0, along[-1], count)
     out = np.stack([np.interp(at, along, points[:, j]) for j in range(3)], axis=1)
@@ -177,7 +182,7 @@ def make_profiles(points: np.ndarray, normals: np.ndarray, mode: str | ProfileMo
     axis = parsed.axis or auto_axis(normals)
     n = slice_count(points, axis, spacing)
     which = slice_indices(points, axis, spacing)
-    lo = float(points[:, AXES[axis]].min())
+    lo = slice_origin(points, axis, spacing)
     occupied = np.bincount(which, minlength=n) >= 2
     if parsed.kind in ("centre", "auto"):
         wanted = [centre_index(points, axis, spacing)]

@@ -1,0 +1,211 @@
+"""Profiler stages and profiles on synthetic clouds: invariants, every mode, every error."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+
+from common.config import PipelineConfig
+from services.profiler import stages
+from services.profiler.pipeline import process_cloud, profile
+from services.profiler.profiles import (ProfileError, auto_axis, make_profiles, parse_mode,
+                                        slice_indices)
+from services.sampler.pipeline import PerceptionError
+
+SPACING = 0.01
+VIEW = np.array([0.4, 0.0, 0.8])
+
+
+def sheet(nx: int = 30, ny: int = 40, z: float = 0.15, seed: int = 0) -> np.ndarray:
+    """A horizontal sheet sampled at 5 mm under the camera, with 1 mm noise."""
+    rng = np.random.default_rng(seed)
+    x, y = np.meshgrid(np.arange(nx * 2) * 0.005 + 0.25, np.arange(ny * 2) * 0.005 - 0.2)
+    pts = np.stack([x.ravel(), y.ravel(), np.full(x.size, z)], axis=1)
+    return pts + rng.normal(0, 0.001, pts.shape)
+
+
+def cylinder_cap(radius: float = 0.1, length: float = 0.2, full: bool = False) -> np.ndarray:
+    """A cylinder along x (its section curves in y-z); the upper half, or all of it."""
+    a = np.linspace(0, 2 * np.pi if full else np.pi, 400 if full else 200, endpoint=not full)
+    x = np.arange(0.3, 0.3 + length, 0.004)
+    A, X = np.meshgrid(a, x)
+    return np.stack([X.ravel(), radius * np.cos(A.ravel()), 0.2 + radius * np.sin(A.ravel())], 1)
+
+
+@settings(max_examples=40, deadline=None)
+@given(arrays(np.float64, st.tuples(st.integers(1, 300), st.just(3)),
+              elements=st.floats(-1.0, 1.0)), st.sampled_from([0.005, 0.01, 0.037]))
+def test_voxel_downsampling_is_idempotent(points, spacing):
+    once, _ = stages.voxel_downsample(points, spacing)
+    twice, _ = stages.voxel_downsample(once, spacing)
+    assert len(once) <= len(points)
+    assert np.allclose(once, twice, atol=1e-12)
+    # one point per voxel, every voxel of the input kept
+    assert len(np.unique(np.floor(once / spacing), axis=0)) == len(once)
+    assert len(np.unique(np.floor(points / spacing), axis=0)) == len(once)
+
+
+def test_voxel_downsampling_dense_and_sparse_grids_agree():
+    rng = np.random.default_rng(1)
+    pts = rng.random((5000, 3)) * 0.5
+    dense, _ = stages.voxel_downsample(pts, 0.01)
+    far = np.vstack([pts, [[500.0, 500.0, 500.0]]])  # a huge bounding box: the sorting path
+    sparse, _ = stages.voxel_downsample(far, 0.01)
+    assert np.allclose(dense, sparse[:-1])
+    with pytest.raises(ValueError, match="spacing"):
+        stages.voxel_downsample(pts, 0.0)
+
+
+def test_normals_are_unit_and_face_the_camera():
+    pts, _ = stages.voxel_downsample(cylinder_cap(), SPACING)
+    normals = stages.estimate_normals(pts, VIEW, 0.06, 30)
+    assert np.allclose(np.linalg.norm(normals, axis=1), 1.0)
+    assert (np.einsum("ij,ij->i", normals, VIEW - pts) > 0).all()
+    # on a cylinder the normal is radial
+    radial = pts * [0.0, 1.0, 1.0] - [0.0, 0.0, 0.2]
+    radial /= np.linalg.norm(radial, axis=1, keepdims=True)
+    inner = (pts[:, 0] > 0.33) & (pts[:, 0] < 0.47) & (pts[:, 2] > 0.23)
+    cos = np.einsum("ij,ij->i", normals[inner], radial[inner])
+    assert np.degrees(np.arccos(np.clip(cos, -1, 1))).max() < 5.0
+
+
+def two_objects_and_noise(seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    a = sheet(20, 20)
+    b = sheet(8, 8) + [0.0, 0.35, 0.0]  # 15 cm apart from a
+    specks = rng.random((6, 3)) * 0.02 + [0.8, 0.8, 0.1]  # a few isolated points
+    return np.vstack([a, b, specks])
+
+
+def test_cluster_count_does_not_depend_on_point_order():
+    pts, _ = stages.voxel_downsample(two_objects_and_noise(), SPACING)
+    labels = stages.cluster(pts, eps=0.05, min_points=10)
+    rng = np.random.default_rng(3)
+    for _ in range(3):
+        perm = rng.permutation(len(pts))
+        shuffled = stages.cluster(pts[perm], eps=0.05, min_points=10)
+        assert shuffled.max() == labels.max() == 1
+        # same partition, same ids (ids go by size, largest first)
+        assert np.array_equal(shuffled, labels[perm])
+
+
+def test_small_clusters_are_discarded_and_ids_go_by_size():
+    pts, _ = stages.voxel_downsample(two_objects_and_noise(), SPACING)
+    labels = stages.cluster(pts, eps=0.05, min_points=3)
+    summary = stages.summarise(pts, labels)
+    assert summary.sizes[0] > summary.sizes[1]
+    kept = stages.discard_small(labels, int(summary.sizes[1]), pts)
+    assert kept.max() == 0 and np.count_nonzero(kept == 0) == summary.sizes[0]
+
+
+def test_selection_centred_by_index_by_ids_and_unknown_ids():
+    pts, _ = stages.voxel_downsample(two_objects_and_noise(), SPACING)
+    labels = stages.discard_small(stages.cluster(pts, 0.05, 10), 5, pts)
+    s = stages.summarise(pts, labels)
+    above_small = np.array([0.33, 0.35 + 0.03, 0.8])
+    assert stages.select_clusters(s, above_small, [0, 0, -1], True, 0, []) == [1]
+    assert stages.select_clusters(s, VIEW, [0, 0, -1], True, 0, []) == [0]
+    assert stages.select_clusters(s, above_small, [0, 0, -1], False, 0, []) == [0]
+    assert stages.select_clusters(s, VIEW, [0, 0, -1], True, 0, [1, 0, 1]) == [0, 1]
+    with pytest.raises(ValueError, match=r"cluster ids \[7\] do not exist"):
+        stages.select_clusters(s, VIEW, [0, 0, -1], True, 0, [7])
+    with pytest.raises(ValueError, match="cluster_idx 5"):
+        stages.select_clusters(s, VIEW, [0, 0, -1], False, 5, [])
+
+
+def flat_object():
+    pts, _ = stages.voxel_downsample(sheet(), SPACING)
+    return pts, np.tile([0.0, 0.0, 1.0], (len(pts), 1))
+
+
+def test_modes_parse_and_bad_modes_name_the_choices():
+    assert parse_mode("centre-x").kind == "centre"
+    assert parse_mode("specific-y:3,1,4").indices == (3, 1, 4)
+    assert parse_mode("auto").axis is None
+    for bad in ("centre-z", "specific-x:", "specific-x:a", "diagonal"):
+        with pytest.raises(ProfileError, match="multi-x"):
+            parse_mode(bad)
+
+
+def test_every_mode_returns_what_it_promises_on_a_sheet():
+    pts, normals = flat_object()
+    # slices are the layers of the world-anchored voxel grid
+    cell = np.floor(pts / SPACING).astype(int)
+    nx, ny = (len(np.unique(cell[:, k])) for k in (0, 1))
+    assert 30 <= nx <= 31 and 40 <= ny <= 41  # 0.30 x 0.40 m at 1 cm (noise may straddle)
+    mid = (pts[:, 0].min() + pts[:, 0].max()) / 2
+    centre = make_profiles(pts, normals, "centre-x", SPACING)
+    assert [(p.axis, p.slice_index) for p in centre] == [
+        ("x", int(np.floor(mid / SPACING) - cell[:, 0].min()))]
+    # the x profile runs along y over the sheet's width, a point every `spacing`
+    p = centre[0]
+    assert np.ptp(p.points[:, 0]) < 1e-9  # flattened on the slab axis
+    assert np.all(np.diff(p.points[:, 1]) > 0)  # ordered, from smaller y
+    assert np.linalg.norm(np.diff(p.points, axis=0), axis=1) == pytest.approx(SPACING, rel=0.15)
+    assert make_profiles(pts, normals, "centre-y", SPACING)[0].axis == "y"
+    multi_x = make_profiles(pts, normals, "multi-x", SPACING)
+    assert [p.slice_index for p in multi_x] == list(range(nx))
+    assert len(make_profiles(pts, normals, "multi-y", SPACING)) == ny
+    spec = make_profiles(pts, normals, "specific-y:0,5,2", SPACING)
+    assert [(p.axis, p.slice_index) for p in spec] == [("y", 0), ("y", 5), ("y", 2)]
+    with pytest.raises(ProfileError, match="do not exist"):
+        make_profiles(pts, normals, f"specific-x:{nx}", SPACING)
+
+
+def test_an_empty_slice_is_replaced_by_the_next_one():
+    pts, normals = flat_object()
+    gap = np.isin(slice_indices(pts, "x", SPACING), [5, 6])
+    pts, normals = pts[~gap], normals[~gap]
+    got = make_profiles(pts, normals, "specific-x:5,6,3", SPACING)
+    assert [p.slice_index for p in got] == [7, 7, 3]
+    assert 5 not in [p.slice_index for p in make_profiles(pts, normals, "multi-x", SPACING)]
+
+
+def test_cluster_trim_shrinks_both_ends():
+    pts, normals = flat_object()
+    full = make_profiles(pts, normals, "centre-x", SPACING)[0]
+    trimmed = make_profiles(pts, normals, "centre-x", SPACING, cluster_trim=0.05)[0]
+    assert np.ptp(trimmed.points[:, 1]) == pytest.approx(np.ptp(full.points[:, 1]) - 0.10,
+                                                         abs=SPACING)
+    with pytest.raises(ProfileError, match="at least 2"):
+        make_profiles(pts, normals, "centre-x", SPACING, cluster_trim=0.3)
+
+
+def test_a_curved_section_is_followed_around_not_sorted():
+    pts, _ = stages.voxel_downsample(cylinder_cap(full=True), SPACING)
+    normals = stages.estimate_normals(pts, np.array([0.4, 0.0, 0.2]), 0.06, 30)
+    ring = make_profiles(pts, normals, "centre-x", SPACING)[0]
+    steps = np.linalg.norm(np.diff(ring.points, axis=0), axis=1)
+    # going around the circle: every step about `spacing`, the whole circumference covered
+    assert steps.max() < 2.5 * SPACING
+    assert steps.sum() == pytest.approx(2 * np.pi * 0.1, rel=0.1)
+    # a sort by y would jump across the circle
+    by_y = ring.points[np.argsort(ring.points[:, 1])]
+    assert np.linalg.norm(np.diff(by_y, axis=0), axis=1).max() > 5 * SPACING
+
+
+def test_auto_picks_the_direction_the_normals_turn_in():
+    pts, _ = stages.voxel_downsample(cylinder_cap(), SPACING)
+    normals = stages.estimate_normals(pts, VIEW, 0.06, 30)
+    assert auto_axis(normals) == "x"  # the section curves along y: slices across x
+    turned = pts[:, [1, 0, 2]]
+    assert auto_axis(normals[:, [1, 0, 2]]) == "y"
+    got = make_profiles(turned, normals[:, [1, 0, 2]], "auto", SPACING)
+    assert len(got) == 1 and got[0].axis == "y"
+
+
+def test_pipeline_errors_are_perception_errors():
+    params = PipelineConfig()
+    with pytest.raises(PerceptionError, match="empty"):
+        process_cloud(np.zeros((0, 3)), VIEW, None, params)
+    sparse = np.random.default_rng(0).random((30, 3)) * 3.0  # nothing dense enough
+    with pytest.raises(PerceptionError, match="no cluster"):
+        process_cloud(sparse, VIEW, None, params)
+    result = process_cloud(sheet(), VIEW, np.array([0, 0, -1.0]), params)
+    with pytest.raises(PerceptionError, match="do not exist"):
+        profile(result, "centre-x", [3], params)
+    profiles, timings = profile(result, "multi-y", [0], params)
+    assert len(profiles) in (40, 41) and set(timings) == {"select", "profiles"}
