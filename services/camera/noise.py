@@ -81,6 +81,7 @@ class NoiseModel:
         self.rng = np.random.default_rng(config.seed)
         self.rms_scale = config.subpixel / (focal_px * config.baseline_m)
         self.lit = lit_region(height, width, config.strobe_lit_fraction)
+        self.lit_flat = np.flatnonzero(self.lit)
         self.cos_grazing = math.cos(math.radians(config.grazing_angle_deg))
 
     def reseed(self, seed: int) -> None:
@@ -112,18 +113,22 @@ class NoiseModel:
             drop |= grazing
         gain = None
         report.strobe_lit = self.is_lit(stamp)
+        flat_drop = drop.reshape(-1)
         if report.strobe_lit:
-            lit = self.lit & valid & ~drop
-            report.strobe_pixels = int(np.count_nonzero(lit))
-            strobe_drop = lit & (self.rng.random(depth.shape, dtype=np.float32)
-                                 < c.strobe_drop_fraction)
-            report.strobe_dropped = int(np.count_nonzero(strobe_drop))
-            drop |= strobe_drop
+            lit = self.lit_flat[valid.reshape(-1)[self.lit_flat] & ~flat_drop[self.lit_flat]]
+            report.strobe_pixels = len(lit)
+            strobe_drop = lit[self.rng.random(len(lit), dtype=np.float32)
+                              < c.strobe_drop_fraction]
+            report.strobe_dropped = len(strobe_drop)
+            flat_drop[strobe_drop] = True
             gain = np.where(self.lit, np.float32(c.strobe_noise_gain), np.float32(1.0))
         if c.speckle_fraction > 0:
-            speckle = self.rng.random(depth.shape, dtype=np.float32) < c.speckle_fraction
-            report.speckle = int(np.count_nonzero(speckle & valid & ~drop))
-            drop |= speckle
+            # as many dropouts as a per-pixel coin would give, without a coin per pixel
+            count = self.rng.binomial(depth.size, c.speckle_fraction)
+            speckle = self.rng.integers(0, depth.size, size=count)
+            report.speckle = int(np.count_nonzero(valid.reshape(-1)[speckle]
+                                                  & ~flat_drop[speckle]))
+            flat_drop[speckle] = True
         if c.depth_noise and c.subpixel > 0:
             sigma = np.square(depth) * np.float32(self.rms_scale)
             if gain is not None:

@@ -30,6 +30,7 @@ RIGID_LINKS = ("panda_link7", "panda_hand")  # fixed to the camera through the f
 ROBOT_COLOR = (0.92, 0.92, 0.92)
 AMBIENT = 0.25
 BACKGROUND = np.array([18, 18, 24], dtype=np.uint8)
+PLANE_TOL_M = 2e-4  # adaptive casting: corner samples this close to one plane are a plane
 
 
 def intrinsics(width: int, height: int, hfov_deg: float) -> np.ndarray:
@@ -47,6 +48,16 @@ def camera_rays(K: np.ndarray, width: int, height: int) -> np.ndarray:
     dirs[:, 1] = ((v - K[1, 2]) / K[1, 1]).ravel()
     dirs[:, 2] = 1.0
     return dirs
+
+
+def rotate(v: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """(N, 3) float32 vectors rotated by R: v @ R.T without BLAS, whose worker threads
+    spin against the ray caster's on a single core."""
+    R = R.astype(np.float32)
+    out = v[:, 0:1] * R[:, 0]
+    out += v[:, 1:2] * R[:, 1]
+    out += v[:, 2:3] * R[:, 2]
+    return out
 
 
 def noise_config(camera: CameraConfig, overrides: dict) -> NoiseConfig:
@@ -77,6 +88,7 @@ class RenderStats:
     shade_ms: float = 0.0
     noise_ms: float = 0.0
     total_ms: float = 0.0
+    adaptive_cast: int = 0  # in-between pixels cast individually (adaptive mode)
     links_cast: list[str] = field(default_factory=list)
     noise: NoiseReport = field(default_factory=NoiseReport)
 
@@ -87,7 +99,7 @@ class SimulatedCamera:
     model_name = "Intel RealSense D435 (simulated)"
 
     def __init__(self, scene: Scene, camera: CameraConfig, occlude_robot: bool = True,
-                 nthreads: int = 0):
+                 nthreads: int = 1, adaptive: bool = True):
         self.scene = scene
         self.camera = camera
         self.width, self.height = camera.width, camera.height
@@ -99,14 +111,34 @@ class SimulatedCamera:
         self.stats = RenderStats()
         self._dirs = camera_rays(self.K, self.width, self.height)
         self._dir_norm = np.linalg.norm(self._dirs, axis=1)
-        self._rays = np.empty((self.width * self.height, 6), dtype=np.float32)
+        self.adaptive = adaptive
+        # Adaptive casting: rays on every 2nd pixel of a padded grid; the pixels between
+        # are cast only where the corner samples do not lie on one plane of one geometry.
+        self._gh, self._gw = self.height // 2 + 1, self.width // 2 + 1
+        self._ph, self._pw = 2 * self._gh - 1, 2 * self._gw - 1
+        padded = camera_rays(self.K, self._pw, self._ph).reshape(self._ph, self._pw, 3)
+        self._padded_dirs = padded.reshape(-1, 3)
+        self._grid_dirs = np.ascontiguousarray(padded[0::2, 0::2])
+        self._grid_norm = np.linalg.norm(self._grid_dirs, axis=2)
+        self._grid_rays = np.empty((self._gh * self._gw, 6), dtype=np.float32)
+        self._cells = np.arange((self._gh - 1) * (self._gw - 1)).reshape(self._gh - 1,
+                                                                          self._gw - 1)
         self._raycast = o3d.t.geometry.RaycastingScene()
         colors = []
         for obj in scene.objects:
             self._raycast.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(obj.mesh))
             colors.append(obj.color)
-        self._albedo = np.array(colors + [ROBOT_COLOR], dtype=np.float32)
-        self._robot_id = len(colors)
+        # colour lookup [geometry row, light level] -> rgb; rows: scene objects, no
+        # return, robot
+        self._background_id = len(colors)
+        self._robot_id = len(colors) + 1
+        albedo = np.array(colors + [(0, 0, 0), ROBOT_COLOR], dtype=np.float32)
+        light = AMBIENT + (1.0 - AMBIENT) * np.linspace(0.0, 1.0, 256, dtype=np.float32)
+        shaded = albedo[:, None, :] * light[None, :, None]
+        self._lut = (shaded * 255.0).astype(np.uint8)
+        self._lut_lit = (np.minimum(shaded * 1.6 + 0.15, 1.0) * 255.0).astype(np.uint8)
+        self._lut[self._background_id] = BACKGROUND
+        self._lut_lit[self._background_id] = BACKGROUND
         half_h = math.atan(self.width / 2 / self.K[0, 0])
         half_v = math.atan(self.height / 2 / self.K[1, 1])
         # frustum side planes as unit normals (camera frame): outside when n . p > 0
@@ -151,6 +183,7 @@ class SimulatedCamera:
         t = ans["t_hit"].numpy().copy()
         n = ans["primitive_normals"].numpy()
         self._hand_t = t
+        self._hand_pixels = np.flatnonzero(np.isfinite(t))
         self._hand_cos = np.abs(np.einsum("ij,ij->i", n, self._dirs)) / self._dir_norm
 
     def panda(self) -> PandaModel:
@@ -184,41 +217,121 @@ class SimulatedCamera:
         T = np.asarray(T_world_camera, dtype=float)
         if T.shape != (4, 4) or not np.isfinite(T).all():
             raise ValueError(f"T_world_camera: expected a finite 4x4 matrix, got {T.shape}")
-        R = T[:3, :3].astype(np.float32)
-        rays = self._rays
-        rays[:, :3] = T[:3, 3]
-        rays[:, 3:] = self._dirs @ R.T
-        ans = self._raycast.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=self.nthreads)
-        t = ans["t_hit"].numpy()
-        gid = ans["geometry_ids"].numpy()
-        normals = ans["primitive_normals"].numpy()
+        self._adaptive_cast = 0
+        if self.adaptive:
+            t, cos, gid = self._cast_adaptive(T)
+        else:
+            t, cos, gid = self._cast_exact(T)
         t1 = time.perf_counter()
-        # cos of the incidence angle; dirs rotate rigidly so their norm is precomputed
-        cos = np.abs(np.einsum("ij,ij->i", normals, rays[:, 3:])) / self._dir_norm
-        albedo_idx = np.where(gid == INVALID_ID, -1, gid).astype(np.int64)
+        # INVALID_ID is the largest uint32: clipping maps "no return" to its colour row
+        albedo_idx = np.minimum(gid, np.uint32(self._background_id))
         links_cast: list[str] = []
         if self.occlude_robot:
-            closer = self._hand_t < t
-            t = np.where(closer, self._hand_t, t)
-            cos = np.where(closer, self._hand_cos, cos)
-            albedo_idx[closer] = self._robot_id
+            hand = self._hand_pixels[self._hand_t[self._hand_pixels] < t[self._hand_pixels]]
+            t[hand] = self._hand_t[hand]
+            cos[hand] = self._hand_cos[hand]
+            albedo_idx[hand] = self._robot_id
             if q is not None:
                 links_cast = self._occlude_links(T, q, t, cos, albedo_idx)
         t2 = time.perf_counter()
         c = self.camera
         hit = np.isfinite(t) & (t >= c.depth_min_m) & (t <= c.depth_max_m)
         depth_m = np.where(hit, t, 0.0).astype(np.float32).reshape(self.height, self.width)
-        color = self._shade(albedo_idx, cos, np.isfinite(t), stamp)
+        color = self._shade(albedo_idx, cos, stamp)
         t3 = time.perf_counter()
         noisy, report = self.noise.apply(depth_m, cos.reshape(self.height, self.width), stamp)
         depth = np.round(noisy * (1.0 / DEPTH_SCALE)).astype(np.uint16)
         t4 = time.perf_counter()
         self.stats = RenderStats(cast_ms=(t1 - t0) * 1e3, links_ms=(t2 - t1) * 1e3,
                                  shade_ms=(t3 - t2) * 1e3, noise_ms=(t4 - t3) * 1e3,
-                                 total_ms=(t4 - t0) * 1e3, links_cast=links_cast, noise=report)
+                                 total_ms=(t4 - t0) * 1e3, adaptive_cast=self._adaptive_cast,
+                                 links_cast=links_cast, noise=report)
         return RgbdFrame(camera_id=c.camera_id, seq=seq, stamp=stamp, width=self.width,
                          height=self.height, K=self.K, depth=depth, depth_scale=DEPTH_SCALE,
                          color=color, T_world_camera=T)
+
+    def _cast_exact(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One ray per pixel: depth, cos of incidence and geometry id (flat arrays)."""
+        rays = np.empty((self.width * self.height, 6), dtype=np.float32)
+        rays[:, :3] = T[:3, 3]
+        rays[:, 3:] = rotate(self._dirs, T[:3, :3])
+        ans = self._raycast.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=self.nthreads)
+        normals = ans["primitive_normals"].numpy()
+        cos = np.abs(np.einsum("ij,ij->i", normals, rays[:, 3:])) / self._dir_norm
+        return ans["t_hit"].numpy().copy(), cos, ans["geometry_ids"].numpy().copy()
+
+    def _cast_adaptive(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Like `_cast_exact`, casting about a third of the rays.
+
+        Rays go to every 2nd pixel. A cell of 2x2 samples is planar when its corners hit
+        the same geometry and the three other corners lie within PLANE_TOL_M of the plane
+        through the first corner with that corner's normal (or all miss); inverse depth is
+        affine in the pixel coordinates over a plane, so averaging it is exact there, and
+        off a curved surface it errs by the sagitta over 2 pixels (micrometres here). The
+        pixels of every other cell are cast. What is missed: features thinner than 2 px
+        lying entirely between samples.
+        """
+        gh, gw, ph, pw = self._gh, self._gw, self._ph, self._pw
+        R = T[:3, :3].astype(np.float32)
+        rays = self._grid_rays
+        rays[:, :3] = T[:3, 3]
+        rays[:, 3:] = rotate(self._grid_dirs.reshape(-1, 3), R)
+        ans = self._raycast.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=self.nthreads)
+        tg = ans["t_hit"].numpy().reshape(gh, gw)
+        gg = ans["geometry_ids"].numpy().reshape(gh, gw)
+        n_cam = rotate(ans["primitive_normals"].numpy(), R.T).reshape(gh, gw, 3)
+        d = self._grid_dirs
+        nd = np.einsum("ijk,ijk->ij", n_cam, d)
+        cosg = np.abs(nd) / self._grid_norm
+        # plane through corner 00 with its normal: t_k = t00 * (n.d00) / (n.d_k)
+        n00, t00, nd00 = n_cam[:-1, :-1], tg[:-1, :-1], nd[:-1, :-1]
+        g00 = gg[:-1, :-1]
+        same = (gg[:-1, 1:] == g00) & (gg[1:, :-1] == g00) & (gg[1:, 1:] == g00)
+        planar = np.abs(nd00) > 1e-3
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+            for dk, tk in ((d[:-1, 1:], tg[:-1, 1:]), (d[1:, :-1], tg[1:, :-1]),
+                           (d[1:, 1:], tg[1:, 1:])):
+                predicted = t00 * nd00 / np.einsum("ijk,ijk->ij", n00, dk)
+                planar &= np.abs(predicted - tk) < PLANE_TOL_M
+            missed = g00 == INVALID_ID
+            good = same & (planar | missed)
+            w = 1.0 / tg  # 0 where nothing is hit
+            t = np.empty((ph, pw), dtype=np.float32)
+            cos = np.empty((ph, pw), dtype=np.float32)
+            gid = np.empty((ph, pw), dtype=np.uint32)
+            t[0::2, 0::2], cos[0::2, 0::2], gid[0::2, 0::2] = tg, cosg, gg
+            for rows, cols, wsum, csum, k in (
+                    (slice(0, None, 2), slice(1, None, 2), w[:, :-1] + w[:, 1:],
+                     cosg[:, :-1] + cosg[:, 1:], 2.0),
+                    (slice(1, None, 2), slice(0, None, 2), w[:-1, :] + w[1:, :],
+                     cosg[:-1, :] + cosg[1:, :], 2.0),
+                    (slice(1, None, 2), slice(1, None, 2),
+                     w[:-1, :-1] + w[:-1, 1:] + w[1:, :-1] + w[1:, 1:],
+                     cosg[:-1, :-1] + cosg[:-1, 1:] + cosg[1:, :-1] + cosg[1:, 1:], 4.0)):
+                t[rows, cols] = k / wsum
+                cos[rows, cols] = csum / k
+            gid[0::2, 1::2] = gg[:, :-1]
+            gid[1::2, 0::2] = gg[:-1, :]
+            gid[1::2, 1::2] = g00
+        # cast the in-between pixels of the cells that are not planar
+        bad = self._cells[~good]
+        ci, cj = bad // (gw - 1), bad % (gw - 1)
+        base = 2 * ci * pw + 2 * cj
+        pixels = np.concatenate([base + 1, base + pw, base + pw + 1])
+        self._adaptive_cast = len(pixels)
+        if len(pixels):
+            extra = np.empty((len(pixels), 6), dtype=np.float32)
+            extra[:, :3] = T[:3, 3]
+            extra[:, 3:] = rotate(self._padded_dirs[pixels], R)
+            got = self._raycast.cast_rays(o3d.core.Tensor.from_numpy(extra),
+                                          nthreads=self.nthreads)
+            t.ravel()[pixels] = got["t_hit"].numpy()
+            gid.ravel()[pixels] = got["geometry_ids"].numpy()
+            normals = got["primitive_normals"].numpy()
+            cos.ravel()[pixels] = (np.abs(np.einsum("ij,ij->i", normals, extra[:, 3:]))
+                                   / np.linalg.norm(self._padded_dirs[pixels], axis=1))
+        h, w_ = self.height, self.width
+        return (t[:h, :w_].ravel(), cos[:h, :w_].ravel(), gid[:h, :w_].ravel())
 
     def _occlude_links(self, T_world_camera: np.ndarray, q: np.ndarray, t: np.ndarray,
                        cos: np.ndarray, albedo_idx: np.ndarray) -> list[str]:
@@ -242,7 +355,7 @@ class SimulatedCamera:
             dirs = self._dirs[pixels]
             rays = np.empty((len(pixels), 6), dtype=np.float32)
             rays[:, :3] = T_link_camera[:3, 3]
-            rays[:, 3:] = dirs @ T_link_camera[:3, :3].T
+            rays[:, 3:] = rotate(dirs, T_link_camera[:3, :3])
             ans = link.raycast.cast_rays(o3d.core.Tensor.from_numpy(rays),
                                          nthreads=self.nthreads)
             lt = ans["t_hit"].numpy()
@@ -278,15 +391,12 @@ class SimulatedCamera:
         v, u = np.mgrid[v0:v1, u0:u1]
         return (v * self.width + u).ravel()
 
-    def _shade(self, albedo_idx: np.ndarray, cos: np.ndarray, hit: np.ndarray,
-               stamp: float) -> np.ndarray:
-        """Lambertian shading under a headlight: edges and slopes show as brightness steps."""
-        light = np.float32(AMBIENT) + np.float32(1.0 - AMBIENT) * cos.astype(np.float32)
-        rgb = self._albedo[albedo_idx] * light[:, None]
-        rgb = rgb.reshape(self.height, self.width, 3)
+    def _shade(self, albedo_idx: np.ndarray, cos: np.ndarray, stamp: float) -> np.ndarray:
+        """Lambertian shading under a headlight: edges and slopes show as brightness steps;
+        a lit strobe brightens the region it lights."""
+        level = (np.clip(cos, 0.0, 1.0) * 255.0).astype(np.uint8)
+        rgb = self._lut[albedo_idx, level].reshape(self.height, self.width, 3)
         if self.noise.is_lit(stamp):
-            lit = self.noise.lit
-            rgb[lit] = np.minimum(rgb[lit] * 1.6 + 0.15, 1.0)
-        out = (rgb * 255.0).astype(np.uint8)
-        out[~hit.reshape(self.height, self.width)] = BACKGROUND
-        return out
+            lit = self.noise.lit_flat
+            rgb.reshape(-1, 3)[lit] = self._lut_lit[albedo_idx[lit], level[lit]]
+        return rgb

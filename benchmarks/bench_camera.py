@@ -1,0 +1,79 @@
+"""Simulated D435 frame rate: 640x480 RGB-D frames per second with noise on, on one core.
+
+Scenes: the shipped default (aerofoil demo) and the Subaru car mesh of the original
+experiments (`../shared/meshes/Subaru.stl`, about 23k triangles, scale 0.008, at
+(0.5, 0, 0.15)), each from the down_med start pose. The process is pinned to one CPU and
+open3d casts on one thread. Figures: median and p95 wall time per frame, fps from the
+median; the CPU time of the process per frame (all its threads) and the fps it allows (the
+machine is shared, so wall time includes waiting for the core);
+the exact (one ray per pixel) renderer for comparison, and the encode time of a frame.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from common.config import Config
+from common.scene import Scene, load_scene, parse_scene
+from services.camera.sim import SimulatedCamera
+
+ROOT = Path(__file__).resolve().parents[1]
+SUBARU = ROOT.parent / "shared" / "meshes" / "Subaru.stl"
+
+
+def subaru_scene() -> Scene:
+    spec = {"objects": [{"mesh": str(SUBARU), "scale": 0.008, "pose": [0.5, 0, 0.15, 0, 0, 0]}],
+            "ground": True, "start_pose": "down_med"}
+    return parse_scene(spec, SUBARU.with_suffix(".yaml"))
+
+
+def _time(camera: SimulatedCamera, q: np.ndarray, frames: int) -> dict[str, float]:
+    camera.render(q)  # warm-up
+    times, cpu, encode = [], [], []
+    for i in range(frames):
+        c0 = time.process_time()
+        t0 = time.perf_counter()
+        frame = camera.render(q, seq=i, stamp=i / 30.0)
+        t1 = time.perf_counter()
+        cpu.append(time.process_time() - c0)
+        frame.encode()
+        encode.append(time.perf_counter() - t1)
+        times.append(t1 - t0)
+    ms, cpu_ms = np.array(times) * 1e3, np.array(cpu) * 1e3
+    return {"median_ms": round(float(np.median(ms)), 2),
+            "p95_ms": round(float(np.percentile(ms, 95)), 2),
+            "fps": round(1000.0 / float(np.median(ms)), 1),
+            "cpu_median_ms": round(float(np.median(cpu_ms)), 2),
+            "fps_cpu": round(1000.0 / float(np.median(cpu_ms)), 1),
+            "encode_median_ms": round(float(np.median(encode)) * 1e3, 2)}
+
+
+def run(quick: bool = False) -> dict:
+    if hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+    config = Config()
+    frames = 10 if quick else 60
+    scenes = {"default": load_scene("default")}
+    if SUBARU.is_file():
+        scenes["subaru"] = subaru_scene()
+    out: dict = {"frames": frames, "width": config.camera.width,
+                 "height": config.camera.height, "noise": True, "cores": 1}
+    for name, scene in scenes.items():
+        q = np.array(config.start_poses[scene.start_pose].joints)
+        camera = SimulatedCamera(scene, config.camera, nthreads=1)
+        out[name] = _time(camera, q, frames)
+        out[name]["triangles"] = sum(len(o.mesh.triangles) for o in scene.objects)
+        out[name]["stages_ms"] = {k: round(getattr(camera.stats, k), 2)
+                                  for k in ("cast_ms", "links_ms", "shade_ms", "noise_ms")}
+        exact = SimulatedCamera(scene, config.camera, nthreads=1, adaptive=False)
+        out[name]["exact"] = _time(exact, q, max(5, frames // 4))
+    return out
+
+
+if __name__ == "__main__":
+    print(json.dumps(run(quick=bool(os.environ.get("QUICK"))), indent=2))
