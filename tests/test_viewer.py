@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import signal
 import subprocess
 import time
 from pathlib import Path
@@ -149,6 +151,7 @@ def test_palette_separates_ids_and_greys_noise() -> None:
     assert (colors[1] == colors[4]).all()
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not CHROMIUM.exists(), reason="Debian chromium is not installed")
 def test_web_viewer_draws_the_recorded_session(recorded_session: Path, tmp_path: Path) -> None:
     playwright = pytest.importorskip("playwright.sync_api")
@@ -159,8 +162,8 @@ def test_web_viewer_draws_the_recorded_session(recorded_session: Path, tmp_path:
     grpc_port, web_port = free_port(), free_port()
     server = subprocess.Popen(
         [str(RERUN), str(rrd), "--serve-web", "--bind", "127.0.0.1", "--port", str(grpc_port),
-         "--web-viewer-port", str(web_port)], stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT, text=True, env=rerun_env())
+         "--web-viewer-port", str(web_port)], stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL, env=rerun_env(), start_new_session=True)
     shot = tmp_path / "viewer.png"
     try:
         assert wait_until(lambda: _listening(web_port) and _listening(grpc_port), 20)
@@ -175,7 +178,8 @@ def test_web_viewer_draws_the_recorded_session(recorded_session: Path, tmp_path:
             page.screenshot(path=str(shot))
             browser.close()
     finally:
-        server.terminate()
+        # The `rerun` script runs the viewer binary as a child: stop the whole group.
+        os.killpg(server.pid, signal.SIGTERM)
         server.wait(10)
     image = np.asarray(Image.open(shot).convert("L"), dtype=np.float64)
     world = image[60:760, 0:760]  # the 3-D view of the default layout

@@ -20,6 +20,7 @@ from typing import Iterator
 
 import zenoh
 from mcap.exceptions import McapError
+from mcap.reader import make_reader
 from mcap.records import Channel, Message, Schema
 from mcap.stream_reader import StreamReader
 
@@ -32,7 +33,7 @@ from common.log import setup_logging
 log = logging.getLogger(__name__)
 
 # Sleep until this close to a message's time, then spin: sleep alone overshoots by ms.
-SPIN_S = 0.002
+SPIN_S = 0.003
 
 
 @dataclass(frozen=True)
@@ -129,6 +130,10 @@ def replay(bus: Bus, path: str | Path, *, rate: float = 1.0, topics: list[str] |
     stats = ReplayStats()
     publishers: dict[str, Publisher] = {}
     frames = zenoh.KeyExpr(bus.keys.camera_frame("*"))
+    for key, type_name in recorded_channels(path).items():
+        # Declared before the clock starts: a declaration takes milliseconds.
+        if topics is None or any(zenoh.KeyExpr(t).intersects(key) for t in topics):
+            _publisher(bus, publishers, key, type_name, fast, frames)
     while not stop.is_set():
         reader = RecordingReader(path, topics)
         t0_wall = t0_log = None
@@ -141,15 +146,10 @@ def replay(bus: Bus, path: str | Path, *, rate: float = 1.0, topics: list[str] |
                 due = t0_wall + (msg.log_time_ns - t0_log) / 1e9 / rate
                 _sleep_until(due, stop)
                 stats.max_late_ms = max(stats.max_late_ms, (time.monotonic() - due) * 1e3)
-            pub = publishers.get(msg.key)
+            pub = publishers.get(msg.key) or _publisher(bus, publishers, msg.key,
+                                                        msg.message_type, fast, frames)
             if pub is None:
-                cls = m.REGISTRY.get(msg.message_type) or bus.keys.message_type(msg.key)
-                if cls is None:
-                    log.warning("skipping %s: no message type for it", msg.key)
-                    continue
-                # Frames stay a dropping stream in real time, as the camera publishes them.
-                pub = publishers[msg.key] = bus.publisher(
-                    msg.key, cls, stream=not fast and frames.intersects(msg.key))
+                continue
             pub.put_encoded(msg.payload)
             stats.messages += 1
         stats.passes += 1
@@ -162,6 +162,29 @@ def replay(bus: Bus, path: str | Path, *, rate: float = 1.0, topics: list[str] |
         if not loop or reader.messages == 0:
             break
     return stats
+
+
+def recorded_channels(path: str | Path) -> dict[str, str]:
+    """Key -> message type of every channel, from the summary (empty when there is none)."""
+    try:
+        with open(path, "rb") as f:
+            summary = make_reader(f).get_summary()
+    except (McapError, struct.error, EOFError, ValueError):
+        return {}  # a truncated file: publishers are then declared as keys appear
+    if summary is None:
+        return {}
+    return {c.topic: c.metadata.get("message_type", "") for c in summary.channels.values()}
+
+
+def _publisher(bus: Bus, publishers: dict[str, Publisher], key: str, type_name: str,
+               fast: bool, frames: zenoh.KeyExpr) -> Publisher | None:
+    cls = m.REGISTRY.get(type_name) or bus.keys.message_type(key)
+    if cls is None:
+        log.warning("skipping %s: no message type for it", key)
+        return None
+    # Frames stay a dropping stream in real time, as the camera publishes them.
+    publishers[key] = bus.publisher(key, cls, stream=not fast and frames.intersects(key))
+    return publishers[key]
 
 
 def _sleep_until(due: float, stop: threading.Event) -> None:
