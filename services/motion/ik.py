@@ -24,6 +24,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from scipy.spatial.transform import Rotation
+
 from common.config import MotionConfig
 from common.geometry import pose7_to_matrix
 from common.robot import ARM_JOINTS, CAMERA_FRAME, TCP_FRAME, PandaModel
@@ -37,11 +39,20 @@ FRAMES = {"camera": CAMERA_FRAME, "tcp": TCP_FRAME}
 FINGER_JOINTS = ("panda_finger_joint1", "panda_finger_joint2")
 PANDA_REACH_M = 0.855  # Franka's stated reach, from the shoulder (joint 2) axis
 SHOULDER_Z_M = 0.333
+# Shoulder to wrist centre is under 0.8 m and the camera sits under 0.2 m beyond the
+# wrist: a target farther than this is not retried from other seeds.
+_HOPELESS_M = 1.1
+_SHOULDER = np.array([0.0, 0.0, SHOULDER_Z_M])
 # Converge this far inside the tolerance, so a reachable pose is not marginal.
 _CONVERGE_FRACTION = 1e-3
 _STALL_ITERATIONS = 8
 _RESTART_SEEDS = 16
 _LIMIT_MARGIN = 1e-6
+# A far target is approached through intermediate poses this far apart (continuation):
+# full Gauss-Newton steps straight at it jump to contorted branches of the arm.
+_STAGE_M = 0.05
+_STAGE_RAD = math.radians(15.0)
+_STAGE_STEPS = 3
 
 
 class IkError(ValueError):
@@ -259,16 +270,54 @@ class IkSolver:
                     break
         return steps, pos, ang, roll
 
+    def _stages(self, frame: str, T_target: np.ndarray, free_roll: bool) -> list[np.ndarray]:
+        """Intermediate poses from the frame's current pose to a far target (free roll:
+        turning the z axis only, so a roll the task leaves free is not walked back)."""
+        T_now = self.robot.get_T_world_frame(frame)
+        distance = math.dist(T_now[:3, 3], T_target[:3, 3])
+        R_now = T_now[:3, :3]
+        if free_roll:
+            z_now, z_goal = R_now[:, 2], T_target[:3, 2]
+            angle = math.acos(max(-1.0, min(1.0, float(z_now @ z_goal))))
+        else:
+            angle = _roll_and_residual(R_now, T_target[:3, :3])[0]
+        count = math.ceil(max(distance / _STAGE_M, angle / _STAGE_RAD))
+        if count <= 1:
+            return []
+        if free_roll:
+            axis = np.cross(z_now, z_goal)
+            norm = float(np.linalg.norm(axis))
+            rotvec = R_now.T @ (axis / norm * angle) if norm > 1e-9 else np.zeros(3)
+        else:
+            rotvec = Rotation.from_matrix(R_now.T @ T_target[:3, :3]).as_rotvec()
+        stages = []
+        for k in range(1, count):
+            f = k / count
+            T = np.eye(4)
+            T[:3, 3] = T_now[:3, 3] + f * (T_target[:3, 3] - T_now[:3, 3])
+            T[:3, :3] = R_now @ Rotation.from_rotvec(f * rotvec).as_matrix()
+            stages.append(T)
+        return stages
+
     def _solve_one(self, frame: str, T_target: np.ndarray, q_start: np.ndarray,
                    free_roll: bool) -> _Attempt:
         s = self.settings
         self._set_q(q_start)
+        staged = 0
         if free_roll:
             solver, position, axis = self._roll_solver(frame)
+            for T_stage in self._stages(frame, T_target, True):
+                position.target_world = T_stage[:3, 3]
+                axis.targetAxis_world = T_stage[:3, 2]
+                for _ in range(_STAGE_STEPS):
+                    solver.solve(True)
+                    self.robot.update_kinematics()
+                staged += _STAGE_STEPS
             position.target_world = T_target[:3, 3]
             axis.targetAxis_world = T_target[:3, 2]
             steps, pos, tilt, roll = self._iterate(solver, frame, T_target, True,
                                                    s.max_iterations)
+            steps += staged
             limit = math.radians(s.roll_tolerance_deg)
             if abs(roll) <= limit:
                 return self._attempt(steps, pos, tilt, roll)
@@ -283,9 +332,15 @@ class IkSolver:
             excess = max(0.0, abs(roll) - limit)
             return self._attempt(steps + more, pos, math.hypot(tilt, excess), roll)
         solver, task = self._frame_solver(frame)
+        for T_stage in self._stages(frame, T_target, False):
+            task.T_world_frame = T_stage
+            for _ in range(_STAGE_STEPS):
+                solver.solve(True)
+                self.robot.update_kinematics()
+            staged += _STAGE_STEPS
         task.T_world_frame = T_target
         steps, pos, ang, roll = self._iterate(solver, frame, T_target, False, s.max_iterations)
-        return self._attempt(steps, pos, ang, roll)
+        return self._attempt(steps + staged, pos, ang, roll)
 
     def _attempt(self, steps: int, pos_m: float, ang_rad: float, roll_rad: float) -> _Attempt:
         return _Attempt(self._q(), pos_m * 1e3, math.degrees(ang_rad), math.degrees(roll_rad),
@@ -335,9 +390,10 @@ class IkSolver:
         previous = seed
         for i in range(n):
             starts = [previous]
-            if not np.array_equal(previous, seed):
-                starts.append(seed)
-            starts.extend(self._restart_seeds)
+            if np.linalg.norm(poses[i, :3] - _SHOULDER) < _HOPELESS_M:
+                if not np.array_equal(previous, seed):
+                    starts.append(seed)
+                starts.extend(self._restart_seeds)
             best: _Attempt | None = None
             steps = 0
             for start in starts:
@@ -369,8 +425,7 @@ class IkSolver:
 
     @staticmethod
     def _explain(pose: np.ndarray, frame: str, reason: str) -> str:
-        shoulder = np.array([0.0, 0.0, SHOULDER_Z_M])
-        distance = float(np.linalg.norm(pose[:3] - shoulder))
+        distance = float(np.linalg.norm(pose[:3] - _SHOULDER))
         if distance > PANDA_REACH_M and reason.startswith("position"):
             return (f"out of reach: {frame} target {distance:.2f} m from the shoulder "
                     f"(Panda reach {PANDA_REACH_M} m); {reason}")

@@ -38,4 +38,5 @@ def wave_sheet_path(n: int = 200, x: float = 0.5, width: float = 0.5, amplitude:
     tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
     normals = np.cross(tangent, np.array([1.0, 0.0, 0.0]))
     normals *= np.sign(normals[:, 2:3])  # outward: up, towards the camera
-    return camera_poses_from_surface(points, normals, standoff, tangent)
+    # Image x against the profile direction: the camera's roll at the down_med start pose.
+    return camera_poses_from_surface(points, normals, standoff, -tangent)

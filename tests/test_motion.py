@@ -1,0 +1,253 @@
+"""The motion service on a real Zenoh bus: IK query, execution, joint-state stream, commands."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+import uuid
+
+import numpy as np
+import pytest
+
+from common import messages as m
+from common.config import load_config
+from common.geometry import matrix_to_pose7, pose7_to_matrix
+from common.robot import T_TCP_CAMERA
+from services.motion.cli import ik_main
+from services.motion.executor import SimulatedArm
+from services.motion.samples import wave_sheet_path
+from services.motion.service import MotionService
+from services.motion.trajectory import Limits, move_trajectory
+from tests.conftest import bus_overrides, start_service, stop_service, wait_until
+
+FAR_POSE = [1.5, 0.0, 0.333, 1.0, 0.0, 0.0, 0.0]
+
+
+class Inbox:
+    """Messages received on a real subscription, with their arrival times."""
+
+    def __init__(self) -> None:
+        self.items: list[tuple[float, m.Message]] = []
+        self._lock = threading.Lock()
+
+    def __call__(self, msg: m.Message) -> None:
+        with self._lock:
+            self.items.append((time.monotonic(), msg))
+
+    def messages(self) -> list:
+        with self._lock:
+            return [msg for _, msg in self.items]
+
+    def find(self, request_id: str) -> list:
+        return [x for x in self.messages() if getattr(x, "request_id", None) == request_id]
+
+
+def motion_config(port: int, *extra: str):
+    return load_config(overrides=bus_overrides(port) + list(extra), env={})
+
+
+def make_targets(poses: np.ndarray) -> m.InspectionTargets:
+    T_cam = pose7_to_matrix(poses)
+    tcp = matrix_to_pose7(T_cam @ np.linalg.inv(T_TCP_CAMERA))
+    n = len(poses)
+    return m.InspectionTargets(request_id=uuid.uuid4().hex, camera_poses=poses, tcp_poses=tcp,
+                               surface_points=poses[:, :3] - 0.25 * T_cam[:, :3, 2],
+                               normals=-T_cam[:, :3, 2], profile_ids=np.zeros(n, np.int32))
+
+
+@pytest.fixture
+def service(router, make_bus, port):
+    """An in-process motion service (no scene obstacles) and a client bus."""
+    made = []
+
+    def _start(*extra: str):
+        cfg = motion_config(port, *extra)
+        svc = MotionService(make_bus("motion", cfg), cfg, scene="")
+        svc.start()
+        made.append(svc)
+        client = make_bus("client", cfg)
+        inbox = Inbox()
+        client.subscribe(client.keys.motion_result, m.MotionResult, inbox)
+        client.subscribe(client.keys.motion_plan, m.MotionPlan, inbox)
+        client.subscribe(client.keys.error, m.ErrorReport, inbox)
+        states = Inbox()
+        client.subscribe(client.keys.joint_state, m.JointState, states, stream=True,
+                         queue_size=256)
+        cmd = client.publisher(client.keys.motion_command, m.MotionCommand)
+        assert wait_until(lambda: len(states.messages()) >= 2, 5.0), "no joint state stream"
+        assert wait_until(lambda: cmd.has_subscribers, 5.0)
+        return svc, client, cmd, inbox, states
+
+    yield _start
+    for svc in made:
+        svc.stop()
+
+
+def command(pub, **kwargs) -> str:
+    request_id = uuid.uuid4().hex
+    pub.put(m.MotionCommand(request_id=request_id, **kwargs))
+    return request_id
+
+
+def result_of(inbox: Inbox, request_id: str, timeout: float = 20.0) -> m.MotionResult:
+    assert wait_until(lambda: any(isinstance(x, m.MotionResult) for x in inbox.find(request_id)),
+                      timeout), f"no MotionResult for {request_id}"
+    return next(x for x in inbox.find(request_id) if isinstance(x, m.MotionResult))
+
+
+def test_joint_state_stream_is_100_hz_while_moving_and_reaches_the_start_pose(service) -> None:
+    svc, client, cmd, inbox, states = service()
+    time.sleep(1.0)
+    idle = [t for t, s in states.items if not s.moving]
+    idle_rate = (len(idle) - 1) / (idle[-1] - idle[0])
+    assert 8.0 <= idle_rate <= 12.0
+    goal = np.array(svc.config.start_poses["down_high"].joints)
+    rid = command(cmd, command="move_to", start_pose="down_high")
+    result = result_of(inbox, rid)
+    assert result.status == "completed", result.reason
+    moving = np.array([t for t, s in states.items if s.moving])
+    assert result.duration_s > 1.0 and len(moving) > 100
+    rate = (len(moving) - 1) / (moving[-1] - moving[0])
+    assert 90.0 <= rate <= 110.0, f"{rate:.1f} Hz"
+    seqs = [s.seq for _, s in states.items]
+    assert seqs == sorted(seqs)
+    assert wait_until(lambda: not states.messages()[-1].moving, 2.0)
+    np.testing.assert_allclose(states.messages()[-1].position, goal, atol=1e-9)
+
+
+def test_every_named_start_pose_is_reached() -> None:
+    config = load_config(env={})
+    limits = Limits.scaled(config.motion.velocity_scale, config.motion.acceleration_scale)
+    arm = SimulatedArm(np.array(config.start_poses[config.session.start_pose].joints),
+                       sim_speed=100.0)
+    try:
+        for name, pose in config.start_poses.items():
+            goal = np.array(pose.joints)
+            outcome = arm.follow(move_trajectory(arm.state().q, goal, limits))
+            assert outcome.status == "completed", name
+            np.testing.assert_allclose(arm.state().q, goal, atol=1e-12, err_msg=name)
+    finally:
+        arm.close()
+
+
+def test_ik_query_plans_and_execute_skips_the_unreachable_target(service) -> None:
+    svc, client, cmd, inbox, states = service("motion.sim_speed=20.0",
+                                              "pipeline.tgt_motion_delay=0.1")
+    poses = np.vstack([wave_sheet_path(12)[:5], [FAR_POSE], wave_sheet_path(12)[5:]])
+    targets = make_targets(poses)
+    [plan] = client.query(client.keys.ik_query, targets, m.MotionPlan, timeout=20.0)
+    assert plan.request_id == targets.request_id and plan.frame == "camera"
+    assert plan.reachable.tolist() == [True] * 5 + [False] + [True] * 7
+    assert "out of reach" in plan.reasons[5] and plan.reasons[0] == ""
+    assert len(plan.target_times) == 12 and plan.cycle_time_s > 12 * 0.1
+    reached = plan.q[plan.reachable]
+    assert plan.max_joint_jump_rad == pytest.approx(np.abs(np.diff(reached, axis=0)).max())
+    assert len(plan.times) == len(plan.trajectory) > 10
+    assert wait_until(lambda: any(isinstance(x, m.MotionPlan) for x in inbox.find(plan.request_id)))
+    before = len(states.messages())
+    rid = command(cmd, command="execute", plan_request_id=plan.request_id)
+    result = result_of(inbox, rid)
+    assert result.status == "completed", result.reason
+    assert (result.executed_targets, result.total_targets) == (12, 13)
+    assert "skipped 1 of 13" in result.reason and "#5" in result.reason
+    wait_until(lambda: not states.messages()[-1].moving, 2.0)
+    np.testing.assert_allclose(svc.arm.state().q, plan.q[-1], atol=1e-9)
+    # No joint state of the execution left the joint box of the reachable solutions.
+    visited = np.array([s.position for s in states.messages()[before:]])
+    lo = np.minimum(plan.q[plan.reachable].min(0), plan.trajectory[0])
+    hi = np.maximum(plan.q[plan.reachable].max(0), plan.trajectory[0])
+    assert ((visited >= lo - 1e-9) & (visited <= hi + 1e-9)).all()
+
+
+def test_abort_policy_refuses_to_move(service) -> None:
+    svc, client, cmd, inbox, states = service("motion.unreachable_policy=\"abort\"")
+    targets = make_targets(np.vstack([wave_sheet_path(4), [FAR_POSE]]))
+    [plan] = client.query(client.keys.ik_query, targets, m.MotionPlan, timeout=20.0)
+    assert plan.policy == "abort" and len(plan.trajectory) == 0 and not plan.reachable[-1]
+    q_before = svc.arm.state().q
+    rid = command(cmd, command="execute", plan_request_id=plan.request_id)
+    result = result_of(inbox, rid)
+    assert result.status == "aborted" and result.executed_targets == 0
+    assert "1 of 5 targets unreachable" in result.reason
+    time.sleep(0.2)
+    np.testing.assert_array_equal(svc.arm.state().q, q_before)
+    assert not any(s.moving for s in states.messages())
+
+
+def test_pause_resume_and_stop_on_the_bus(service) -> None:
+    svc, client, cmd, inbox, states = service()
+    rid = command(cmd, command="move_to", start_pose="front_med")  # a long move (~6 s)
+    assert wait_until(lambda: svc.arm.state().moving, 3.0)
+    time.sleep(0.3)
+    assert result_of(inbox, command(cmd, command="pause")).status == "completed"
+    time.sleep(1.0)  # braking takes < 0.3 s
+    q_paused = svc.arm.state().q
+    time.sleep(0.3)
+    np.testing.assert_array_equal(svc.arm.state().q, q_paused)
+    assert states.messages()[-1].moving  # paused, still on its trajectory
+    assert result_of(inbox, command(cmd, command="resume")).status == "completed"
+    assert wait_until(lambda: np.abs(svc.arm.state().q - q_paused).max() > 0.01, 2.0)
+    assert result_of(inbox, command(cmd, command="stop")).status == "completed"
+    move = result_of(inbox, rid)
+    assert move.status == "stopped"
+    goal = np.array(svc.config.start_poses["front_med"].joints)
+    assert np.abs(svc.arm.state().q - goal).max() > 0.1
+    again = result_of(inbox, command(cmd, command="resume"))
+    assert again.status == "failed" and "not paused" in again.reason
+
+
+def test_bad_commands_are_answered_and_reported(service) -> None:
+    svc, client, cmd, inbox, states = service()
+    r = result_of(inbox, command(cmd, command="execute", plan_request_id="nope"))
+    assert r.status == "failed" and "no plan for request 'nope'" in r.reason
+    r = result_of(inbox, command(cmd, command="move_to", start_pose="upside_down"))
+    assert r.status == "failed" and "unknown start pose" in r.reason and "down_med" in r.reason
+    r = result_of(inbox, command(cmd, command="move_to", q=[0, 0, 0, 0.5, 0, 1.5, 0]))
+    assert r.status == "failed" and "q[3]" in r.reason and "outside the limits" in r.reason
+    raw = client.session.declare_publisher(client.keys.motion_command)
+    raw.put(b"\x93not a command")
+    assert wait_until(lambda: any(isinstance(x, m.ErrorReport) and x.service == "motion"
+                                  for x in inbox.messages()), 5.0)
+    r = result_of(inbox, command(cmd, command="move_to", start_pose="down_high"))
+    assert r.status == "completed"  # still serving
+
+
+def test_service_process_answers_the_ik_query_and_executes(router, make_bus, port) -> None:
+    proc = start_service("motion", port, "--scene", "", "--set", "motion.sim_speed=20.0")
+    try:
+        client = make_bus("client")
+        assert not client.wait_for_services(["motion"], timeout=60.0), stop_service(proc)
+        inbox = Inbox()
+        client.subscribe(client.keys.motion_result, m.MotionResult, inbox)
+        cmd = client.publisher(client.keys.motion_command, m.MotionCommand)
+        targets = make_targets(wave_sheet_path(8))
+        [plan] = client.query(client.keys.ik_query, targets, m.MotionPlan, timeout=20.0)
+        assert plan.reachable.all() and plan.position_error_mm.max() <= 1.0
+        assert wait_until(lambda: cmd.has_subscribers, 5.0)
+        result = result_of(inbox, command(cmd, command="execute",
+                                          plan_request_id=plan.request_id))
+        assert result.status == "completed" and result.executed_targets == 8
+    finally:
+        log = stop_service(proc)
+    assert "ready" in log
+
+
+def test_ik_cli_writes_per_pose_results_and_totals(tmp_path) -> None:
+    poses = np.vstack([wave_sheet_path(6), [FAR_POSE]])
+    src = tmp_path / "poses.json"
+    src.write_text(json.dumps({"poses": poses.tolist()}))
+    out = tmp_path / "ik.json"
+    assert ik_main(["--poses", str(src), "--frame", "camera", "--free-roll",
+                    "--json", str(out)]) == 0
+    data = json.loads(out.read_text())
+    assert data["totals"]["poses"] == 7 and data["totals"]["reachable"] == 6
+    assert data["totals"]["free_roll"] is True
+    first, last = data["poses"][0], data["poses"][-1]
+    assert set(first) >= {"reachable", "position_error_mm", "orientation_error_deg", "q",
+                          "iterations", "reason"}
+    assert first["reachable"] and len(first["q"]) == 7 and first["reason"] == ""
+    assert not last["reachable"] and "out of reach" in last["reason"]
+    np.save(tmp_path / "poses.npy", poses[:, :6])
+    assert ik_main(["--poses", str(tmp_path / "poses.npy"), "--json", str(out)]) == 2
+    assert ik_main(["--poses", str(tmp_path / "missing.json"), "--json", str(out)]) == 2
