@@ -251,3 +251,32 @@ def test_ik_cli_writes_per_pose_results_and_totals(tmp_path) -> None:
     np.save(tmp_path / "poses.npy", poses[:, :6])
     assert ik_main(["--poses", str(tmp_path / "poses.npy"), "--json", str(out)]) == 2
     assert ik_main(["--poses", str(tmp_path / "missing.json"), "--json", str(out)]) == 2
+
+
+def test_a_move_through_an_obstacle_is_never_planned() -> None:
+    import open3d as o3d
+
+    from services.motion.collision import CollisionChecker, obstacles_from_meshes
+    from services.motion.ik import IkSolver
+    from services.motion.plan import plan_path
+
+    config = load_config(env={})
+    seed = np.array(config.start_poses["down_med"].joints)
+    solver = IkSolver()
+    path = wave_sheet_path(40)
+    ends = solver.solve_path(path[[0, -1]], "camera", seed)
+    assert ends.reachable.all()
+    hand_mid = solver.model.fk(ends.q.mean(axis=0), "panda_hand")[:3, 3]
+    box = o3d.geometry.TriangleMesh.create_box(0.06, 0.06, 0.06)
+    box.translate(hand_mid - 0.03)
+    checker = CollisionChecker(obstacles_from_meshes([box], prefix="post"))
+    assert checker.reason(ends.q[0]) == "" and checker.reason(ends.q[1]) == ""
+    assert "post0" in checker.segment_reason(ends.q[0], ends.q[1])
+    solver.collision = checker
+    limits = Limits.scaled(0.5, 0.5)
+    planned = plan_path(solver, "r1", path[[0, -1]], ends.q[0], limits)
+    assert planned.message.reachable.tolist() == [True, False]
+    assert planned.message.reasons[1].startswith("move from the previous target collides")
+    assert planned.trajectory.target_indices.tolist() == [0]
+    aborted = plan_path(solver, "r2", path[[0, -1]], ends.q[0], limits, policy="abort")
+    assert aborted.trajectory is None and len(aborted.message.trajectory) == 0

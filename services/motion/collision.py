@@ -36,6 +36,8 @@ _CAMERA_MOUNT_LINKS = ("panda_hand", "panda_link7", "panda_leftfinger", "panda_r
 _FLAT_M = 0.01  # a ground mesh thinner than this is a floor: checked as a slab
 _SLAB_M = 1.0
 _FINGER_OPENING = 0.04
+# Joint-space spacing of the configurations checked along a move between two targets.
+SEGMENT_STEP_RAD = 0.05
 
 
 @dataclass(frozen=True)
@@ -179,3 +181,15 @@ class CollisionChecker:
 
     def check_many(self, Q: np.ndarray) -> list[str]:
         return [self.reason(q) for q in np.asarray(Q, dtype=float)]
+
+    def segment_reason(self, q0: np.ndarray, q1: np.ndarray,
+                       step_rad: float = SEGMENT_STEP_RAD) -> str:
+        """"" when the straight joint-space move q0 -> q1 is collision-free, checked at
+        configurations no more than `step_rad` apart on any joint (ends excluded)."""
+        q0, q1 = np.asarray(q0, dtype=float), np.asarray(q1, dtype=float)
+        count = int(np.ceil(np.abs(q1 - q0).max() / step_rad))
+        for f in np.arange(1, count) / max(count, 1):
+            reason = self.reason(q0 + f * (q1 - q0))
+            if reason:
+                return f"{reason} on the way ({f:.0%} of the move)"
+        return ""

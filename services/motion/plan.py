@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from common import messages as m
+from services.motion.collision import CollisionChecker
 from services.motion.ik import IkResult, IkSolver
 from services.motion.trajectory import Limits, Trajectory, build_trajectory
 
@@ -34,6 +35,19 @@ def unreachable_summary(ik: IkResult, limit: int = 5) -> str:
     return f"{len(bad)} of {len(ik)} targets unreachable ({shown}{more})"
 
 
+def _drop_colliding_moves(checker: CollisionChecker, ik: IkResult, q_start: np.ndarray) -> None:
+    """Mark a target unreachable when the move into it from the previous visited one
+    collides; the next target is then reached from the one before (a new move, checked)."""
+    previous = q_start
+    for i in np.flatnonzero(ik.reachable):
+        reason = checker.segment_reason(previous, ik.q[i])
+        if reason:
+            ik.reachable[i] = False
+            ik.reasons[i] = f"move from the previous target collides: {reason}"
+        else:
+            previous = ik.q[i]
+
+
 def plan_path(solver: IkSolver, request_id: str, poses: np.ndarray, q_start: np.ndarray,
               limits: Limits, frame: str = "camera", free_roll: bool = False,
               policy: str = "skip", dwell_s: float = 0.0) -> Planned:
@@ -42,6 +56,8 @@ def plan_path(solver: IkSolver, request_id: str, poses: np.ndarray, q_start: np.
     t0 = time.perf_counter()
     ik = solver.solve_path(poses, frame, q_start, free_roll)
     t_ik = time.perf_counter()
+    if solver.collision is not None:
+        _drop_colliding_moves(solver.collision, ik, q_start)
     reach = np.flatnonzero(ik.reachable)
     trajectory: Trajectory | None = None
     if policy == "skip" or len(reach) == len(ik):

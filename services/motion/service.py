@@ -166,9 +166,10 @@ class MotionService:
                          f"[{lim.lower[j]:.4f}, {lim.upper[j]:.4f}]")
             return None
         if self.collision is not None:
-            reason = self.collision.reason(goal)
+            reason = self.collision.reason(goal) or self.collision.segment_reason(
+                self.arm.state().q, goal)
             if reason:
-                self._result(cmd, "failed", f"goal configuration collides: {reason}")
+                self._result(cmd, "failed", f"move to the goal collides: {reason}")
                 return None
         return ("move", goal[None], np.array([-1]), 1, "")
 
@@ -178,6 +179,11 @@ class MotionService:
             q_now = self.arm.state().q
             if kind == "move":
                 trajectory = move_trajectory(q_now, goals[0], self.limits)
+            elif self.collision is not None and (
+                    reason := self.collision.segment_reason(q_now, goals[0])):
+                self._result(cmd, "failed", f"approach to the first target collides: {reason}",
+                             total=total)
+                return
             else:  # re-timed from where the arm is now, through the plan's solutions
                 trajectory = build_trajectory(q_now, goals, self.limits,
                                               self.config.pipeline.tgt_motion_delay, ids)
