@@ -85,6 +85,10 @@ def run(quick: bool = False) -> dict:
     figures["self_collision_checks_per_s"] = len(q) / (time.perf_counter() - t0)
     with_checks = IkSolver(IkSettings.from_config(config.motion), collision=checker)
     figures["with_self_collision"] = _rates(with_checks, path, seed, False, repeats)
+    # Headline for benchmarks/run_all.py: the seeded path, fixed roll.
+    figures["ik_poses_per_s"] = figures["fixed_roll"]["poses_per_s_median"]
+    figures["ik_success_rate"] = figures["fixed_roll"]["success_rate"]
+    figures["ik_free_roll_gain_points"] = figures["random_rolled"]["gain_points"]
     return figures
 
 
