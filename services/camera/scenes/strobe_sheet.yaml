@@ -7,13 +7,13 @@ objects:
     size: [0.30, 0.25]
     angle_deg: 25
     thickness: 0.002
-    pose: [0.45, 0.0, 0.08, 0, 0, 0]
+    pose: [0.42, 0.0, 0.08, 0, 0, 0]
     color: [0.8, 0.82, 0.85]
   - name: stand
     role: ground
     primitive: box
     size: [0.20, 0.20, 0.08]
-    pose: [0.45, 0.0, 0.04, 0, 0, 0]
+    pose: [0.42, 0.0, 0.04, 0, 0, 0]
 ground: true
 start_pose: down_med
 noise:

@@ -1,0 +1,112 @@
+"""`surfpath camera`: render a scene to files, list scenes and RealSense devices.
+
+    surfpath camera render --scene FILE --out DIR [--frames N] [--noise on|off]
+                           [--start-pose NAME]
+    surfpath camera list
+
+`render` writes, per frame k, `depth_k.png` (uint16 millimetres), `color_k.png` and
+`frame_k.json` (K, width, height, depth_scale, T_world_camera as a 4x4 list, seq, stamp).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from common.config import ConfigError, add_config_args, config_from_args
+from common.messages import RgbdFrame
+
+
+def write_frame(frame: RgbdFrame, out: Path, index: int) -> list[Path]:
+    from PIL import Image
+
+    out.mkdir(parents=True, exist_ok=True)
+    depth = out / f"depth_{index:04d}.png"
+    color = out / f"color_{index:04d}.png"
+    meta = out / f"frame_{index:04d}.json"
+    Image.fromarray(frame.depth).save(depth)  # 16-bit greyscale PNG
+    Image.fromarray(frame.color).save(color)
+    meta.write_text(json.dumps({
+        "camera_id": frame.camera_id, "seq": frame.seq, "stamp": frame.stamp,
+        "width": frame.width, "height": frame.height, "K": frame.K.tolist(),
+        "depth_scale": frame.depth_scale, "T_world_camera": frame.T_world_camera.tolist(),
+    }, indent=2))
+    return [depth, color, meta]
+
+
+def render_main(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="surfpath camera render",
+                                     description="render frames of a scene to PNG + JSON")
+    parser.add_argument("--scene", default=None, help="scene file or shipped scene name")
+    parser.add_argument("--out", required=True, type=Path, help="output folder")
+    parser.add_argument("--frames", type=int, default=1, help="consecutive frames (1/fps apart)")
+    parser.add_argument("--noise", choices=("on", "off"), default="on")
+    parser.add_argument("--start-pose", default=None, help="named start pose (default: the scene's)")
+    add_config_args(parser)
+    args = parser.parse_args(argv)
+    if args.frames < 1:
+        parser.error("--frames must be at least 1")
+    try:
+        config = config_from_args(args)
+    except ConfigError as exc:
+        print(f"surfpath camera render: configuration error: {exc}", file=sys.stderr)
+        return 2
+    from common.scene import SceneError, load_scene
+    from services.camera.sim import SimulatedCamera
+
+    try:
+        scene = load_scene(args.scene or config.camera.scene)
+    except SceneError as exc:
+        print(f"surfpath camera render: {exc}", file=sys.stderr)
+        return 2
+    pose = args.start_pose or scene.start_pose
+    if pose not in config.start_poses:
+        print(f"surfpath camera render: unknown start pose {pose!r} "
+              f"(known: {', '.join(sorted(config.start_poses))})", file=sys.stderr)
+        return 2
+    config.camera.noise.enabled = args.noise == "on"
+    camera = SimulatedCamera(scene, config.camera)
+    q = np.array(config.start_poses[pose].joints)
+    start = time.time()
+    for k in range(args.frames):
+        frame = camera.render(q, seq=k, stamp=start + k / config.camera.fps)
+        write_frame(frame, args.out, k)
+        print(f"frame {k}: {np.count_nonzero(frame.depth)} depth returns, "
+              f"{camera.stats.total_ms:.1f} ms")
+    print(f"wrote {args.frames} frame(s) of {scene.path} from {pose} to {args.out}")
+    return 0
+
+
+def list_main(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="surfpath camera list",
+                                     description="list shipped scenes and RealSense devices")
+    parser.parse_args(argv)
+    from common.scene import scene_names
+    from services.camera.realsense import RealSenseError, list_devices
+
+    print("shipped scenes: " + ", ".join(scene_names()))
+    try:
+        devices = list_devices()
+    except RealSenseError as exc:
+        print(f"RealSense devices: unavailable: {exc}", file=sys.stderr)
+        return 1
+    if not devices:
+        print("RealSense devices: none connected")
+    for dev in devices:
+        print(f"RealSense device: {dev['name']} serial {dev['serial']} "
+              f"firmware {dev['firmware']} usb {dev['usb']}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    commands = {"render": render_main, "list": list_main}
+    if not argv or argv[0] not in commands:
+        print("usage: surfpath camera {render,list} [options]", file=sys.stderr)
+        return 2
+    return commands[argv[0]](argv[1:])

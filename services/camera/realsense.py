@@ -1,0 +1,116 @@
+"""The RealSense backend: a live D435 (depth aligned to colour) or a `.bag` recording.
+
+Same interface as the simulated camera (`info()`, `render(q, seq, stamp)`); the frame's
+pose still comes from Panda forward kinematics of the joint state, since the camera is
+on the hand. `pyrealsense2` is an optional extra (`pip install 'surfpath[realsense]'`),
+imported only when a RealSense backend is used.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common.config import CameraConfig
+from common.messages import CameraInfo, RgbdFrame
+from common.robot import CAMERA_FRAME, T_HAND_CAMERA, PandaModel
+
+FRAME_TIMEOUT_MS = 5000
+
+
+class RealSenseError(RuntimeError):
+    """No pyrealsense2, no device, or a bag file that cannot be played."""
+
+
+def import_pyrealsense2() -> Any:
+    try:
+        import pyrealsense2 as rs  # optional extra
+    except ImportError as exc:
+        raise RealSenseError(
+            "the RealSense backend needs pyrealsense2, which is not installed: "
+            "pip install 'surfpath[realsense]' (or pip install pyrealsense2); "
+            f"import failed with: {exc}") from None
+    return rs
+
+
+def list_devices() -> list[dict[str, str]]:
+    """Name, serial number and firmware of every connected RealSense device."""
+    rs = import_pyrealsense2()
+    out = []
+    for dev in rs.context().query_devices():
+        def info(key: Any) -> str:
+            return dev.get_info(key) if dev.supports(key) else ""
+        out.append({"name": info(rs.camera_info.name),
+                    "serial": info(rs.camera_info.serial_number),
+                    "firmware": info(rs.camera_info.firmware_version),
+                    "usb": info(rs.camera_info.usb_type_descriptor)})
+    return out
+
+
+class RealSenseCamera:
+    """A D435 streaming colour and depth at `camera.fps`, depth aligned to colour."""
+
+    paced = True  # wait_for_frames blocks until the device delivers
+
+    def __init__(self, camera: CameraConfig, bag_file: str | Path | None = None):
+        self.camera = camera
+        self.bag_file = Path(bag_file) if bag_file else None
+        if self.bag_file is not None and not self.bag_file.is_file():
+            raise RealSenseError(f"bag file {self.bag_file} does not exist")
+        rs = import_pyrealsense2()
+        self.rs = rs
+        if self.bag_file is None and not list_devices():
+            raise RealSenseError("no RealSense device is connected (surfpath camera list "
+                                 "shows what is found); use --backend sim or --backend bag")
+        self._model: PandaModel | None = None
+        self.pipeline = rs.pipeline()
+        cfg = rs.config()
+        if self.bag_file is not None:
+            cfg.enable_device_from_file(str(self.bag_file), repeat_playback=True)
+        else:
+            if camera.serial:
+                cfg.enable_device(camera.serial)
+            fps = int(round(camera.fps))
+            cfg.enable_stream(rs.stream.depth, camera.width, camera.height, rs.format.z16, fps)
+            cfg.enable_stream(rs.stream.color, camera.width, camera.height, rs.format.rgb8, fps)
+        try:
+            profile = self.pipeline.start(cfg)
+        except RuntimeError as exc:
+            source = f"bag file {self.bag_file}" if self.bag_file else "the device"
+            raise RealSenseError(f"cannot start streaming from {source}: {exc}") from None
+        self.align = rs.align(rs.stream.color)
+        self.depth_scale = profile.get_device().first_depth_sensor().get_depth_scale()
+        color = profile.get_stream(rs.stream.color).as_video_stream_profile()
+        intr = color.get_intrinsics()
+        self.width, self.height = intr.width, intr.height
+        self.K = np.array([[intr.fx, 0.0, intr.ppx], [0.0, intr.fy, intr.ppy], [0, 0, 1.0]])
+        self.model_name = profile.get_device().get_info(rs.camera_info.name)
+
+    def info(self) -> CameraInfo:
+        c = self.camera
+        return CameraInfo(camera_id=c.camera_id, model=self.model_name, width=self.width,
+                          height=self.height, K=self.K, depth_scale=float(self.depth_scale),
+                          fps=c.fps, depth_min_m=c.depth_min_m, depth_max_m=c.depth_max_m,
+                          T_hand_camera=T_HAND_CAMERA)
+
+    def render(self, q: np.ndarray, seq: int = 0, stamp: float | None = None) -> RgbdFrame:
+        try:
+            frames = self.pipeline.wait_for_frames(FRAME_TIMEOUT_MS)
+        except RuntimeError as exc:
+            raise RealSenseError(f"no frame within {FRAME_TIMEOUT_MS} ms: {exc}") from None
+        aligned = self.align.process(frames)
+        depth = np.asanyarray(aligned.get_depth_frame().get_data()).copy()
+        color = np.asanyarray(aligned.get_color_frame().get_data()).copy()
+        if self._model is None:
+            self._model = PandaModel()
+        T = self._model.fk(np.asarray(q, dtype=float), CAMERA_FRAME)
+        return RgbdFrame(camera_id=self.camera.camera_id, seq=seq,
+                         stamp=time.time() if stamp is None else stamp, width=self.width,
+                         height=self.height, K=self.K, depth=depth,
+                         depth_scale=float(self.depth_scale), color=color, T_world_camera=T)
+
+    def close(self) -> None:
+        self.pipeline.stop()

@@ -1,0 +1,206 @@
+"""The camera service: streams RGB-D frames posed by the newest joint state.
+
+One render thread owns the backend (a RaycastingScene is not thread-safe): it renders
+at `camera.fps` on a fixed clock, so frame k is stamped start + k / fps whatever the
+render time, publishes on a stream publisher that drops under congestion (a slow
+subscriber never slows it), and hands fresh frames to pending captures. A capture query
+(CaptureRequest) waits for the next `samples` frames, which have consecutive seq numbers
+and stamps 1/fps apart.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Iterable
+
+import numpy as np
+
+from common.bus import Bus
+from common.config import Config
+from common.messages import CameraInfo, CaptureRequest, JointState, RgbdFrame
+from common.robot import ARM_JOINTS
+from common.scene import load_scene
+from common.service import service_main
+
+log = logging.getLogger("camera")
+
+MAX_SAMPLES = 300
+RESYNC_AFTER_S = 1.0  # fall this far behind the clock and it restarts from now
+LOG_EVERY_S = 10.0
+
+
+def make_backend(config: Config, backend: str, scene: str, bag_file: str) -> Any:
+    if backend == "sim":
+        from services.camera.sim import SimulatedCamera
+
+        return SimulatedCamera(load_scene(scene), config.camera)
+    from services.camera.realsense import RealSenseCamera
+
+    return RealSenseCamera(config.camera, bag_file=bag_file if backend == "bag" else None)
+
+
+def joint_positions(msg: JointState) -> np.ndarray:
+    """The seven arm joints of a JointState, in ARM_JOINTS order."""
+    index = {name: i for i, name in enumerate(msg.names)}
+    missing = [name for name in ARM_JOINTS if name not in index]
+    if missing:
+        raise ValueError(f"JointState.names lacks {', '.join(missing)}")
+    return msg.position[[index[name] for name in ARM_JOINTS]].astype(float)
+
+
+@dataclass
+class _Capture:
+    samples: int
+    frames: list[RgbdFrame] = field(default_factory=list)
+    done: threading.Event = field(default_factory=threading.Event)
+
+
+class CameraService:
+    def __init__(self, bus: Bus, config: Config, backend: Any, start_q: np.ndarray):
+        self.bus, self.config, self.backend = bus, config, backend
+        self.camera_id = config.camera.camera_id
+        self.fps = config.camera.fps
+        self._q = np.asarray(start_q, dtype=float)
+        self._q_lock = threading.Lock()
+        self._captures: list[_Capture] = []
+        self._captures_lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="camera-render", daemon=True)
+        self.frames_published = 0
+        self.resyncs = 0
+        self.render_errors = 0
+
+    def start(self) -> None:
+        keys = self.bus.keys
+        self._frame_pub = self.bus.publisher(keys.camera_frame(self.camera_id), RgbdFrame,
+                                             stream=True)
+        self._info_pub = self.bus.publisher(keys.camera_info(self.camera_id), CameraInfo,
+                                            stream=True)
+        self.bus.subscribe(keys.joint_state, JointState, self._on_joint_state, stream=True,
+                           queue_size=1)
+        self.bus.queryable(keys.camera_frames_query(self.camera_id), CaptureRequest,
+                           self._on_capture)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(5.0)
+        close = getattr(self.backend, "close", None)
+        if close:
+            close()
+
+    @property
+    def q(self) -> np.ndarray:
+        with self._q_lock:
+            return self._q.copy()
+
+    def _on_joint_state(self, msg: JointState) -> None:
+        q = joint_positions(msg)
+        with self._q_lock:
+            self._q = q
+
+    def _on_capture(self, request: CaptureRequest) -> Iterable[RgbdFrame]:
+        if request.samples > MAX_SAMPLES:
+            raise ValueError(f"CaptureRequest.samples: {request.samples} is above {MAX_SAMPLES}")
+        capture = _Capture(request.samples)
+        with self._captures_lock:
+            self._captures.append(capture)
+        timeout = request.samples / self.fps + 10.0
+        if not capture.done.wait(timeout):
+            with self._captures_lock:
+                if capture in self._captures:
+                    self._captures.remove(capture)
+            raise TimeoutError(f"{len(capture.frames)} of {request.samples} frames within "
+                               f"{timeout:.1f} s")
+        log.info("capture %s: %d frames, seq %d..%d", request.request_id, request.samples,
+                 capture.frames[0].seq, capture.frames[-1].seq)
+        return capture.frames
+
+    def _deliver(self, frame: RgbdFrame) -> None:
+        with self._captures_lock:
+            for capture in list(self._captures):
+                capture.frames.append(frame)
+                if len(capture.frames) >= capture.samples:
+                    self._captures.remove(capture)
+                    capture.done.set()
+
+    def _run(self) -> None:
+        period = 1.0 / self.fps
+        paced = getattr(self.backend, "paced", False)
+        start = time.time()
+        seq = 0
+        last_info = 0.0
+        last_log, frames_at_log = time.monotonic(), 0
+        render_ms: list[float] = []
+        while not self._stop.is_set():
+            stamp = start + seq * period
+            if not paced:
+                wait = stamp - time.time()
+                if wait > 0 and self._stop.wait(wait):
+                    break
+                if time.time() - stamp > RESYNC_AFTER_S:
+                    self.resyncs += 1
+                    log.warning("render fell %.2f s behind the %.0f fps clock; resyncing",
+                                time.time() - stamp, self.fps)
+                    start = time.time() - seq * period
+                    stamp = start + seq * period
+            t0 = time.perf_counter()
+            try:
+                frame = self.backend.render(self.q, seq=seq, stamp=None if paced else stamp)
+            except Exception as exc:  # report, keep the stream alive
+                self.render_errors += 1
+                self.bus.report_error(self.bus.keys.camera_frame(self.camera_id),
+                                      f"render failed: {type(exc).__name__}: {exc}")
+                if self._stop.wait(min(1.0, 10 * period)):
+                    break
+                continue
+            render_ms.append((time.perf_counter() - t0) * 1e3)
+            self._frame_pub.put(frame)
+            self.frames_published += 1
+            self._deliver(frame)
+            seq += 1
+            now = time.monotonic()
+            if now - last_info >= 1.0:
+                self._info_pub.put(self.backend.info())
+                last_info = now
+            if now - last_log >= LOG_EVERY_S:
+                log.info("%d frames (%.1f fps), render median %.1f ms, %d resyncs",
+                         self.frames_published,
+                         (self.frames_published - frames_at_log) / (now - last_log),
+                         float(np.median(render_ms)), self.resyncs)
+                last_log, frames_at_log, render_ms = now, self.frames_published, []
+
+
+def _add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--scene", help="scene file or shipped scene name (camera.scene)")
+    parser.add_argument("--backend", choices=("sim", "realsense", "bag"),
+                        help="camera backend (camera.backend)")
+    parser.add_argument("--bag", help="RealSense .bag file to play (camera.bag_file)")
+
+
+def _factory(bus: Bus, config: Config, args: argparse.Namespace) -> CameraService:
+    from common.scene import SceneError
+    from services.camera.realsense import RealSenseError
+
+    backend_name = args.backend or config.camera.backend
+    scene = args.scene or config.camera.scene
+    try:
+        backend = make_backend(config, backend_name, scene, args.bag or config.camera.bag_file)
+    except (SceneError, RealSenseError) as exc:
+        raise ValueError(str(exc)) from None
+    pose_name = getattr(getattr(backend, "scene", None), "start_pose",
+                        config.session.start_pose)
+    if pose_name not in config.start_poses:
+        raise ValueError(f"start pose {pose_name!r} is not one of "
+                         f"{', '.join(sorted(config.start_poses))}")
+    log.info("backend %s, scene %s, start pose %s, %.0f fps", backend_name,
+             scene if backend_name == "sim" else "-", pose_name, config.camera.fps)
+    return CameraService(bus, config, backend, np.array(config.start_poses[pose_name].joints))
+
+
+def main(argv: list[str] | None = None) -> int:
+    return service_main("camera", _factory, argv, _add_arguments, description=__doc__)

@@ -1,0 +1,123 @@
+"""Scene files: shipped scenes, primitives, mesh files and the errors of bad files."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common.scene import (PRIMITIVES, SceneError, load_scene, naca4, parse_scene,
+                          scene_names, signed_volume)
+from tests.conftest import SHARED_MESHES
+
+SHIPPED = ("default", "strobe_sheet", "suction_roll", "bench", "wave_sheet", "sphere",
+           "distractor")
+
+
+def test_every_shipped_scene_loads_with_an_inspected_object():
+    assert set(SHIPPED) <= set(scene_names())
+    for name in SHIPPED:
+        scene = load_scene(name)
+        assert scene.path.name == f"{name}.yaml"
+        assert scene.start_pose == "down_med"
+        assert len(scene.object_mesh().triangles) > 0
+        assert all(o.role in ("object", "distractor", "ground") for o in scene.objects)
+        assert len(scene.all_meshes()) == len(scene.objects)
+
+
+def test_default_scene_is_an_aerofoil_in_front_of_the_robot_at_working_height():
+    scene = load_scene("default")
+    assert scene.ground and any(o.role == "ground" and o.name == "ground" for o in scene.objects)
+    box = scene.object_mesh().get_axis_aligned_bounding_box()
+    lo, hi = box.min_bound, box.max_bound
+    np.testing.assert_allclose(hi - lo, [0.30, 0.40, 0.30 * 0.12], atol=0.01)
+    assert 0.25 < lo[0] and hi[0] < 0.65 and lo[2] > 0.05  # above the ground crop (trim_base)
+    assert scene.object_mesh().is_watertight()
+
+
+def test_strobe_and_distractor_scenes():
+    strobe = load_scene("strobe_sheet")
+    assert strobe.noise == {"strobe": True}
+    sheet = strobe.object_mesh()
+    area = sheet.get_surface_area()
+    assert 0.14 < area < 0.17  # both faces of a 0.30 x 0.25 plate, plus its rim
+    distractor = load_scene("distractor")
+    roles = [o.role for o in distractor.objects]
+    assert roles.count("distractor") == 1
+    obj = distractor.object_mesh().get_axis_aligned_bounding_box()
+    other = next(o for o in distractor.objects if o.role == "distractor")
+    gap = obj.min_bound[1] - other.mesh.get_axis_aligned_bounding_box().max_bound[1]
+    assert gap > 0.05  # farther apart than DBSCAN's eps
+
+
+def test_naca_section_thickness_and_camber():
+    x, z = naca4("2412", 1.0, 200)
+    assert x.min() == pytest.approx(0.0, abs=1e-3) and x.max() == pytest.approx(1.0, abs=1e-6)
+    upper, lower = z[: len(z) // 2 + 1], z[len(z) // 2 + 1:]
+    assert upper.max() - lower.min() == pytest.approx(0.12, abs=0.01)
+    assert upper.max() == pytest.approx(0.02 + 0.06, abs=0.01)  # camber + half thickness
+
+
+def test_closed_primitives_have_outward_normals():
+    for kind, extra in (("aerofoil", {"chord": 0.3, "span": 0.2}),
+                        ("suction_roll", {"inner_radius": 0.5, "length": 1.0}),
+                        ("box", {"size": [0.1, 0.2, 0.3]})):
+        scene = parse_scene({"objects": [{"primitive": kind, **extra}], "ground": False},
+                            Path("inline.yaml"))
+        assert signed_volume(scene.object_mesh()) > 0, kind
+    assert {"box", "cylinder", "sphere", "plane", "inclined_plane", "wave_sheet", "aerofoil",
+            "suction_roll", "bench"} <= set(PRIMITIVES)
+
+
+def _write(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "scene.yaml"
+    path.write_text(text)
+    return path
+
+
+@pytest.mark.parametrize("body, words", [
+    ("- mesh: meshes/missing.stl\n  name: part\n", ["object 0", "'part'", "'mesh'", "does not exist"]),
+    ("- primitive: teapot\n", ["object 0", "'teapot'", "'primitive'", "unknown primitive"]),
+    ("- primitive: box\n  size: [0.1, 0.1, 0.1]\n- primitive: sphere\n  name: ball\n"
+     "  radius: 0.1\n  pose: [0.5, 0, 0.1]\n", ["object 1", "'ball'", "'pose'", "6 numbers"]),
+    ("- primitive: cylinder\n  radius: -0.1\n  height: 0.2\n", ["object 0", "'radius'", "positive"]),
+    ("- primitive: box\n  size: [0.1, -0.2, 0.1]\n", ["object 0", "'size'", "positive"]),
+    ("- primitive: sphere\n", ["object 0", "'radius'", "missing"]),
+    ("- primitive: sphere\n  radius: 0.1\n  radius_m: 0.2\n", ["'radius_m'", "unknown field"]),
+    ("- primitive: sphere\n  radius: 0.1\n  role: decoration\n", ["'role'", "decoration"]),
+])
+def test_bad_scene_files_name_the_object_and_the_field(tmp_path, body, words):
+    path = _write(tmp_path, "objects:\n" + body)
+    with pytest.raises(SceneError) as err:
+        load_scene(path)
+    for word in words:
+        assert word in str(err.value), (word, str(err.value))
+
+
+def test_bad_scene_level_keys(tmp_path):
+    with pytest.raises(SceneError, match="noise.strobe_hz"):
+        load_scene(_write(tmp_path, "objects:\n- primitive: sphere\n  radius: 0.1\n"
+                                    "noise: {strobe_hz: -3}\n"))
+    with pytest.raises(SceneError, match="unknown key 'noise_level'"):
+        load_scene(_write(tmp_path, "objects:\n- primitive: sphere\n  radius: 0.1\n"
+                                    "noise_level: 2\n"))
+    with pytest.raises(SceneError, match="no object has role 'object'"):
+        load_scene(_write(tmp_path, "objects:\n- primitive: sphere\n  radius: 0.1\n"
+                                    "  role: distractor\n"))
+    with pytest.raises(SceneError, match="no shipped scene 'nonesuch'"):
+        load_scene("nonesuch")
+
+
+@pytest.mark.skipif(not SHARED_MESHES.is_dir(), reason="shared meshes absent")
+def test_mesh_file_relative_to_the_scene_with_scale_and_pose(tmp_path):
+    (tmp_path / "meshes").mkdir()
+    (tmp_path / "meshes" / "Subaru.stl").symlink_to(SHARED_MESHES / "Subaru.stl")
+    path = _write(tmp_path, "objects:\n- mesh: meshes/Subaru.stl\n  scale: 0.008\n"
+                            "  pose: [0.5, 0, 0.15, 0, 0, 0]\nground: false\n")
+    scene = load_scene(path)
+    box = scene.object_mesh().get_axis_aligned_bounding_box()
+    # the README's bounds (x -0.215..0.215, z -0.217..0.046) moved by the pose
+    np.testing.assert_allclose(box.min_bound[[0, 2]], [0.285, -0.067], atol=0.005)
+    np.testing.assert_allclose(box.max_bound[[0, 2]], [0.715, 0.196], atol=0.005)
+    assert 20000 < len(scene.object_mesh().triangles) < 26000
