@@ -108,8 +108,8 @@ class IkResult:
             "success_rate": self.success_rate,
             "frame": self.frame,
             "free_roll": self.free_roll,
-            "max_position_error_mm": float(self.position_error_mm[reached].max()) if reached.any() else None,
-            "max_orientation_error_deg": float(self.orientation_error_deg[reached].max()) if reached.any() else None,
+            "max_position_error_mm": _max_or_none(self.position_error_mm[reached]),
+            "max_orientation_error_deg": _max_or_none(self.orientation_error_deg[reached]),
             "iterations": int(self.iterations.sum()),
             "solve_time_s": self.solve_time_s,
             "poses_per_s": n / self.solve_time_s if self.solve_time_s > 0 else None,
@@ -126,6 +126,10 @@ class IkResult:
             "iterations": int(self.iterations[i]),
             "reason": self.reasons[i],
         } for i in range(len(self))]
+
+
+def _max_or_none(values: np.ndarray) -> float | None:
+    return float(values.max()) if len(values) else None
 
 
 @dataclass

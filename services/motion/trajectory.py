@@ -118,8 +118,9 @@ def _profile(tau: np.ndarray, T: np.ndarray, ta: np.ndarray) -> tuple[np.ndarray
     a = vc / safe_ta
     rising = tau < ta
     falling = tau > T - ta
-    s = np.where(rising, 0.5 * a * tau**2,
-                 np.where(falling, 1.0 - 0.5 * a * (T - tau) ** 2, 0.5 * a * ta**2 + vc * (tau - ta)))
+    cruise = 0.5 * a * ta**2 + vc * (tau - ta)
+    braking = 1.0 - 0.5 * a * (T - tau) ** 2
+    s = np.where(rising, 0.5 * a * tau**2, np.where(falling, braking, cruise))
     ds = np.where(rising, a * tau, np.where(falling, a * (T - tau), vc))
     zero = T <= 0
     return np.where(zero, 1.0, s), np.where(zero, 0.0, ds)
