@@ -1,0 +1,202 @@
+"""The simulated D435 against analytic truth, and its noise model against the formula."""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common.config import Config, NoiseConfig
+from common.geometry import transform
+from common.robot import CAMERA_FRAME, PandaModel
+from common.scene import load_scene, parse_scene
+from services.camera.noise import depth_rms_m, discontinuities, strobe_lit
+from services.camera.sim import SimulatedCamera, intrinsics
+
+QUIET = NoiseConfig(enabled=False)
+# looking straight down: camera z = world -z, camera x = world -y (as down_med)
+R_DOWN = np.array([[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+
+
+def _camera(scene, noise: NoiseConfig = QUIET, occlude_robot: bool = False,
+            adaptive: bool = True) -> SimulatedCamera:
+    config = Config()
+    config.camera.noise = noise
+    return SimulatedCamera(scene, config.camera, occlude_robot=occlude_robot, adaptive=adaptive)
+
+
+def _plane_scene(z: float = 0.0):
+    return parse_scene({"objects": [{"primitive": "plane", "size": [6, 6],
+                                     "pose": [0.5, 0, z, 0, 0, 0]}], "ground": False},
+                       Path("plane.yaml"))
+
+
+def _deproject(frame) -> np.ndarray:
+    v, u = np.nonzero(frame.depth)
+    z = frame.depth[v, u] * frame.depth_scale
+    K = frame.K
+    pts = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], 1)
+    T = frame.T_world_camera
+    return pts @ T[:3, :3].T + T[:3, 3]
+
+
+def test_intrinsics_match_the_d435_colour_hfov():
+    K = intrinsics(640, 480, 69.4)
+    assert 2 * math.degrees(math.atan(320 / K[0, 0])) == pytest.approx(69.4)
+    assert K[0, 0] == K[1, 1]
+
+
+@pytest.mark.parametrize("adaptive", [True, False])
+def test_tilted_plane_depth_within_1mm_on_every_pixel(adaptive):
+    camera = _camera(_plane_scene(), adaptive=adaptive)
+    # 0.6 m above the plane, tilted 20 degrees about the camera x axis
+    tilt = np.array([[1, 0, 0], [0, math.cos(0.35), -math.sin(0.35)],
+                     [0, math.sin(0.35), math.cos(0.35)]])
+    T = transform(R_DOWN @ tilt, [0.5, 0.0, 0.6])
+    frame = camera.render_at(T)
+    assert frame.depth.shape == (480, 640) and frame.depth.dtype == np.uint16
+    assert np.all(frame.depth > 0)
+    # analytic depth: the plane z=0 along each pixel's ray
+    v, u = np.mgrid[0:480, 0:640]
+    d = np.stack([(u - frame.K[0, 2]) / frame.K[0, 0], (v - frame.K[1, 2]) / frame.K[1, 1],
+                  np.ones_like(u, dtype=float)], -1)
+    d_world = d @ T[:3, :3].T
+    truth_mm = -T[2, 3] / d_world[..., 2] * 1000.0
+    assert np.abs(frame.depth - truth_mm).max() <= 1.0
+
+
+def test_sphere_radius_recovered_within_2mm():
+    scene = parse_scene({"objects": [{"primitive": "sphere", "radius": 0.1, "resolution": 200,
+                                      "pose": [0.5, 0.0, 0.1, 0, 0, 0]}], "ground": False},
+                        Path("sphere.yaml"))
+    frame = _camera(scene).render_at(transform(R_DOWN, [0.5, 0.02, 0.55]))
+    pts = _deproject(frame)
+    assert len(pts) > 20000
+    # linear least squares sphere fit: |p|^2 = 2 c.p + (r^2 - |c|^2)
+    A = np.c_[2 * pts, np.ones(len(pts))]
+    sol = np.linalg.lstsq(A, (pts**2).sum(1), rcond=None)[0]
+    centre, radius = sol[:3], math.sqrt(sol[3] + sol[:3] @ sol[:3])
+    assert radius == pytest.approx(0.1, abs=0.002)
+    np.testing.assert_allclose(centre, [0.5, 0.0, 0.1], atol=0.003)
+
+
+@pytest.mark.parametrize("scene_name", ["default", "sphere", "distractor"])
+def test_adaptive_casting_matches_one_ray_per_pixel(scene_name):
+    scene = load_scene(scene_name)
+    q = np.array(Config().start_poses["down_med"].joints)
+    fast = _camera(scene, occlude_robot=True).render(q)
+    exact = _camera(scene, occlude_robot=True, adaptive=False).render(q)
+    differ = np.abs(fast.depth.astype(int) - exact.depth.astype(int)) > 1
+    assert differ.mean() < 1e-3
+    assert np.abs(fast.color.astype(int) - exact.color.astype(int)).max(axis=2).mean() < 2
+
+
+@pytest.mark.parametrize("distance", [0.5, 1.0])
+def test_depth_noise_rms_follows_intel_formula(distance):
+    noise = NoiseConfig(edge_dropout=False, grazing_dropout=False, speckle_fraction=0.0,
+                        quantise_mm=0.0, seed=3)
+    camera = _camera(_plane_scene(), noise)
+    frame = camera.render_at(transform(R_DOWN, [0.5, 0.0, distance]))
+    clean = _camera(_plane_scene()).render_at(transform(R_DOWN, [0.5, 0.0, distance]))
+    err_mm = frame.depth.astype(float) - clean.depth.astype(float)
+    # the uint16 millimetre output adds rounding: each image carries var 1/12 mm^2
+    measured = math.sqrt(max(err_mm.var() - 2 / 12.0, 0.0)) / 1000.0
+    expected = depth_rms_m(distance, camera.K[0, 0], noise.subpixel, noise.baseline_m)
+    assert measured == pytest.approx(expected, rel=0.15)
+
+
+def test_strobe_drops_its_fraction_while_lit_and_nothing_while_dark():
+    noise = NoiseConfig(strobe=True, strobe_drop_fraction=0.3, strobe_lit_fraction=0.5,
+                        depth_noise=False, edge_dropout=False, grazing_dropout=False,
+                        speckle_fraction=0.0)
+    camera = _camera(_plane_scene(), noise)
+    T = transform(R_DOWN, [0.5, 0.0, 0.6])
+    lit_frame = camera.render_at(T, stamp=0.05 / 3.0)  # early in a 3 Hz period: lit
+    report = camera.stats.noise
+    assert report.strobe_lit and report.strobe_pixels == pytest.approx(0.5 * 640 * 480, rel=0.01)
+    lit = camera.noise.lit
+    dropped = (lit_frame.depth[lit] == 0).mean()
+    assert dropped == pytest.approx(0.3, abs=0.01)
+    assert np.all(lit_frame.depth[~lit] > 0)
+    dark_frame = camera.render_at(T, stamp=0.75 / 3.0)  # late in the period: dark
+    assert not camera.stats.noise.strobe_lit
+    assert np.all(dark_frame.depth > 0)
+    assert lit_frame.color[lit].mean() > dark_frame.color[lit].mean() + 30
+
+
+def test_strobe_phase_over_consecutive_frames_at_30fps():
+    states = [strobe_lit(100.0 + k / 30.0, 3.0, 0.5) for k in range(30)]
+    assert sum(states) == 15  # 50 % duty over one second
+    changes = sum(a != b for a, b in zip(states, states[1:]))
+    assert 5 <= changes <= 6  # 3 Hz: on/off every 5 frames
+
+
+def test_speckle_grazing_and_edge_dropouts():
+    scene = load_scene("default")
+    q = np.array(Config().start_poses["down_med"].joints)
+    base = NoiseConfig(depth_noise=False, edge_dropout=False, grazing_dropout=False,
+                       speckle_fraction=0.0)
+    clean = _camera(scene, base).render(q)
+    speckled = _camera(scene, replace(base, speckle_fraction=0.02)).render(q)
+    lost = (clean.depth > 0) & (speckled.depth == 0)
+    assert lost.mean() / (clean.depth > 0).mean() == pytest.approx(0.02, rel=0.1)
+    edges = _camera(scene, replace(base, edge_dropout=True)).render(q)
+    jumps = discontinuities(clean.depth.astype(np.float32) / 1000.0, 0.03)
+    assert jumps.sum() > 500 and np.all(edges.depth[jumps] == 0)
+    # a plane seen at 85 degrees from its normal returns nothing with the grazing cut at 80
+    plane = _plane_scene()
+    steep = transform(R_DOWN @ np.array([[1, 0, 0], [0, math.cos(1.35), -math.sin(1.35)],
+                                         [0, math.sin(1.35), math.cos(1.35)]]), [0.5, 0, 0.05])
+    graze = _camera(plane, replace(base, grazing_dropout=True)).render_at(steep)
+    keep = _camera(plane, base).render_at(steep)
+    assert (keep.depth > 0).sum() > 1000 and (graze.depth > 0).sum() < 0.5 * (keep.depth > 0).sum()
+
+
+def test_noise_is_seeded():
+    scene = load_scene("default")
+    q = np.array(Config().start_poses["down_med"].joints)
+    a = _camera(scene, NoiseConfig(seed=7)).render(q, stamp=1.0)
+    b = _camera(scene, NoiseConfig(seed=7)).render(q, stamp=1.0)
+    c = _camera(scene, NoiseConfig(seed=8)).render(q, stamp=1.0)
+    assert np.array_equal(a.depth, b.depth) and not np.array_equal(a.depth, c.depth)
+
+
+def test_pose_by_forward_kinematics_and_robot_occlusion():
+    scene = load_scene("default")
+    config = Config()
+    q = np.array(config.start_poses["down_med"].joints)
+    with_robot = _camera(scene, occlude_robot=True)
+    frame = with_robot.render(q)
+    np.testing.assert_allclose(frame.T_world_camera, PandaModel().fk(q, CAMERA_FRAME), atol=1e-9)
+    np.testing.assert_allclose(frame.T_world_camera[:3, 3], [0.365, 0.033, 0.62], atol=0.01)
+    without = _camera(scene).render(q)
+    # the hand sits in the lower image rows, closer than the D435's minimum range
+    hidden = (without.depth > 0) & (frame.depth == 0)
+    assert hidden[400:].sum() > 1000 and hidden[:200].sum() == 0
+    assert with_robot.info().K.tolist() == frame.K.tolist()
+    # the aerofoil is fully in view: its silhouette does not touch the image border
+    pts = _deproject(without)
+    on_object = (pts[:, 2] > 0.108) & (np.abs(pts[:, 1]) < 0.21)
+    assert on_object.sum() > 50000
+
+
+def test_render_cli_writes_depth_color_and_metadata(tmp_path):
+    from PIL import Image
+
+    from services.camera.cli import main
+
+    assert main(["render", "--scene", "default", "--out", str(tmp_path), "--frames", "2",
+                 "--noise", "off"]) == 0
+    depth = np.array(Image.open(tmp_path / "depth_0001.png"))
+    color = np.array(Image.open(tmp_path / "color_0000.png"))
+    meta = json.loads((tmp_path / "frame_0000.json").read_text())
+    assert depth.dtype == np.uint16 and depth.shape == (480, 640) and depth.max() > 400
+    assert color.shape == (480, 640, 3)
+    assert meta["width"] == 640 and meta["depth_scale"] == 0.001
+    assert np.array(meta["T_world_camera"]).shape == (4, 4) and len(meta["K"]) == 3
+    assert main(["render", "--scene", "nonesuch", "--out", str(tmp_path)]) == 2
+    assert main(["render", "--out", str(tmp_path), "--start-pose", "upside_down"]) == 2
