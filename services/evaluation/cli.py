@@ -1,0 +1,120 @@
+"""`surfpath eval`: run the pipeline in simulation and score the path against the truth.
+
+    surfpath eval --scene SCENE.yaml|NAME [--mode MODE] [--samples S] [--runs N]
+                  [--seed K] [--config FILE] [--set k=v] [--json OUT.json]
+    surfpath eval thesis-table [--runs 5] [--seed K] [--config FILE] [--set k=v]
+                  [--json OUT.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from common.config import ConfigError, add_config_args, config_from_args
+from common.log import setup_logging
+
+
+
+def _usage_errors() -> tuple[type[Exception], ...]:
+    """What a bad scene, config, mode or an empty stage raises: reported, exit code 2."""
+    from common.scene import SceneError
+    from services.evaluation.pipeline import EvaluationError
+    from services.profiler.profiles import ProfileError
+    from services.sampler.pipeline import PerceptionError
+    from services.targets.generate import TargetError
+
+    return (ConfigError, SceneError, EvaluationError, ProfileError, PerceptionError, TargetError)
+
+
+def _write_json(path: str | None, data: dict[str, Any]) -> None:
+    if path:
+        out = Path(path)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(data, indent=2) + "\n")
+        print(f"wrote {out}")
+
+
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def _print_summary(result: dict[str, Any]) -> None:
+    n, s = result["normal_error_deg"], result["standoff_error_mm"]
+    t = result["timings_ms"]
+    print(f"targets {result['targets']} (runs: {', '.join(map(str, result['runs']))}), "
+          f"reachable {result['reachable_fraction']:.3f}, coverage {result['coverage']:.3f}")
+    print(f"normal error deg: median {n['median']:.2f}, p95 {n['p95']:.2f}, max {n['max']:.2f} "
+          f"({result['axis_misses']} axis misses at 90)")
+    print(f"standoff error mm: median {s['median']:.2f}, p95 {s['p95']:.2f}, max {s['max']:.2f}")
+    print(f"max joint jump {result['max_joint_jump_rad']:.3f} rad, cycle {result['cycle_time_s']:.1f} s, "
+          f"path {result['path_length_m']:.2f} m")
+    print("median ms: " + ", ".join(f"{k} {v:.0f}" for k, v in t.items()))
+
+
+def eval_main(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="surfpath eval", description=__doc__.splitlines()[0])
+    parser.add_argument("--scene", required=True, help="scene file, or a shipped scene name")
+    parser.add_argument("--mode", help="profile mode (default: pipeline.profile_mode)")
+    parser.add_argument("--samples", type=_positive, help="frames per capture (default: "
+                        "pipeline.samples)")
+    parser.add_argument("--runs", type=_positive, default=1, help="runs, one noise seed each")
+    parser.add_argument("--seed", type=int, default=0, help="noise seed of the first run")
+    parser.add_argument("--json", metavar="OUT", help="write the figures as JSON")
+    add_config_args(parser)
+    args = parser.parse_args(argv)
+    setup_logging("eval")
+    from services.evaluation.pipeline import evaluate
+
+    t0 = time.perf_counter()
+    try:
+        config = config_from_args(args)
+        result, _ = evaluate(args.scene, config, args.mode, args.samples, args.runs, args.seed,
+                             progress=lambda line: print(line, flush=True))
+    except _usage_errors() as exc:
+        print(f"surfpath eval: {exc}", file=sys.stderr)
+        return 2
+    _print_summary(result)
+    print(f"evaluated {args.runs} run(s) in {time.perf_counter() - t0:.1f} s")
+    _write_json(args.json, result)
+    return 0
+
+
+def thesis_main(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="surfpath eval thesis-table",
+                                     description="the thesis' sampling experiment, s = 1, 5, 10")
+    parser.add_argument("--runs", type=_positive, default=5, help="runs per s (thesis: 5)")
+    parser.add_argument("--seed", type=int, default=0, help="noise seed of the first run")
+    parser.add_argument("--mode", help="profile mode (default: pipeline.profile_mode)")
+    parser.add_argument("--json", metavar="OUT", help="write the table as JSON")
+    add_config_args(parser)
+    args = parser.parse_args(argv)
+    setup_logging("eval")
+    from services.evaluation.thesis import format_table, run_table
+
+    t0 = time.perf_counter()
+    try:
+        config = config_from_args(args)
+        table = run_table(config, args.runs, args.seed, args.mode,
+                          progress=lambda line: print(line, flush=True))
+    except _usage_errors() as exc:
+        print(f"surfpath eval thesis-table: {exc}", file=sys.stderr)
+        return 2
+    print(format_table(table))
+    print(f"thesis table: {3 * args.runs} runs in {time.perf_counter() - t0:.1f} s")
+    _write_json(args.json, table)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv and argv[0] == "thesis-table":
+        return thesis_main(argv[1:])
+    return eval_main(argv)

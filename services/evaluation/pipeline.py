@@ -1,0 +1,260 @@
+"""The whole inspection pipeline in one process, in simulation, scored against the truth.
+
+scene -> simulated frames at the start pose -> merged cloud (sampler) -> clusters and
+profiles (profiler) -> targets (Algorithm 2) -> IK and trajectory (motion) -> scores
+(`score.score_path`). The stages are the services' own plain functions, called directly
+(no bus), so an evaluation measures the algorithms and not the transport.
+
+Runs differ only by the noise seed (`seed + run index`) and the strobe phase that seed
+draws: the scene, the start pose and the parameters are the same.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+
+from common.config import Config
+from common.scene import Scene, load_scene
+from services.camera.sim import SimulatedCamera, noise_config
+from services.camera.noise import NoiseModel
+from services.evaluation.score import (AxisErrors, CameraModel, SurfaceScorer,
+                                        start_camera_transform, stats)
+from services.motion.collision import CollisionChecker, obstacles_from_scene
+from services.motion.ik import IkSettings, IkSolver
+from services.motion.plan import plan_path
+from services.motion.trajectory import Limits
+from services.profiler.pipeline import process_cloud, profile
+from services.profiler.profiles import parse_mode
+from services.sampler.pipeline import Timings, frame_cloud, merge_samples
+from services.targets.generate import TargetParams, plan_targets
+
+log = logging.getLogger(__name__)
+
+# Primitives whose true surface is smooth: the scorer interpolates vertex normals over
+# their tessellation instead of taking facet normals (half a facet angle of error).
+SMOOTH_PRIMITIVES = frozenset({"sphere", "wave_sheet", "aerofoil", "suction_roll"})
+STAGES = ("capture", "perception", "targets", "ik", "total")
+
+
+class EvaluationError(ValueError):
+    """A run that cannot be evaluated (bad mode, start pose, or a stage found nothing)."""
+
+
+@dataclass
+class RunResult:
+    """One run: the counts of each stage, the plan's figures and its scores."""
+
+    run: int
+    seed: int
+    cloud_points: int  # merged cloud of the s frames, before voxelising
+    object_points: int  # the selected object cluster(s), voxelised
+    profile_points: int
+    targets: int
+    reachable_fraction: float
+    max_joint_jump_rad: float
+    cycle_time_s: float
+    path_length_m: float
+    sampling_time_s: float  # (s - 1) / fps of frame arrival + the sampler's processing
+    normal_errors_deg: np.ndarray
+    standoff_errors_mm: np.ndarray
+    axis_misses: int
+    coverage: float
+    timings_ms: dict[str, float]
+    strobe_lit_frames: int = 0
+
+    def summary(self) -> dict[str, Any]:
+        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
+               if f.name not in ("normal_errors_deg", "standoff_errors_mm")}
+        out["timings_ms"] = dict(self.timings_ms)
+        return out
+
+
+@dataclass
+class Evaluator:
+    """The fixed parts of an evaluation (scene, camera, solver), reused over runs."""
+
+    scene: Scene
+    config: Config
+    mode: str
+    samples: int
+    occlude_robot: bool = True
+    coverage_samples: int = 20000
+    camera: SimulatedCamera = field(init=False)
+    solver: IkSolver = field(init=False)
+    q_start: np.ndarray = field(init=False)
+    T_start_camera: np.ndarray = field(init=False)
+
+    def __post_init__(self) -> None:
+        try:
+            parse_mode(self.mode)
+        except ValueError as exc:
+            raise EvaluationError(str(exc)) from None
+        if self.samples < 1:
+            raise EvaluationError(f"samples must be at least 1, got {self.samples}")
+        start = self.scene.start_pose
+        if start not in self.config.start_poses:
+            raise EvaluationError(f"scene {self.scene.name}: start pose {start!r} is not one of "
+                                  f"{', '.join(sorted(self.config.start_poses))}")
+        t0 = time.perf_counter()
+        self.q_start = np.array(self.config.start_poses[start].joints, dtype=float)
+        self.camera = SimulatedCamera(self.scene, self.config.camera,
+                                      occlude_robot=self.occlude_robot)
+        self.T_start_camera = start_camera_transform(self.q_start)
+        motion = self.config.motion
+        collision = (CollisionChecker(obstacles_from_scene(self.scene))
+                     if motion.check_collisions else None)
+        self.solver = IkSolver(IkSettings.from_config(motion), collision=collision)
+        self.limits = Limits.scaled(motion.velocity_scale, motion.acceleration_scale)
+        self.target_params = TargetParams.from_config(self.config.pipeline)
+        self.smooth_normals = all(o.spec.get("primitive") in SMOOTH_PRIMITIVES
+                                  for o in self.scene.objects if o.role == "object")
+        pipeline = self.config.pipeline
+        self.score_camera = CameraModel.default(
+            self.config.camera.width, self.config.camera.height, self.config.camera.hfov_deg,
+            depth_min_m=self.config.camera.depth_min_m,
+            depth_max_m=pipeline.depth_trunc + pipeline.manual_offset)
+        self.scorer = SurfaceScorer(self.scene.object_mesh(),
+                                    [o.mesh for o in self.scene.objects if o.role != "object"],
+                                    self.smooth_normals)
+        log.info("scene %s: %d objects, start pose %s, mode %s, s = %d, ready in %.0f ms",
+                 self.scene.name, len(self.scene.objects), start, self.mode, self.samples,
+                 1e3 * (time.perf_counter() - t0))
+
+    def capture(self, seed: int) -> tuple[list, int]:
+        """s frames at the start pose, `1/fps` apart, with the run's noise seed; the
+        strobe phase at the first frame is drawn from the same seed."""
+        self.camera.noise = NoiseModel(
+            dataclasses.replace(noise_config(self.config.camera, self.scene.noise), seed=seed),
+            self.camera.width, self.camera.height, float(self.camera.K[0, 0]))
+        stamp0 = 1000.0 + np.random.default_rng(seed).uniform(0.0, 1.0)
+        fps = self.config.camera.fps
+        frames, lit = [], 0
+        for i in range(self.samples):
+            frames.append(self.camera.render(self.q_start, seq=i, stamp=stamp0 + i / fps))
+            lit += int(self.camera.stats.noise.strobe_lit)
+        return frames, lit
+
+    def run(self, run: int, seed: int) -> RunResult:
+        params = self.config.pipeline
+        timings: dict[str, float] = {}
+        t0 = time.perf_counter()
+        frames, lit = self.capture(seed)
+        t1 = time.perf_counter()
+        sampler_timings = Timings()
+        clouds = [frame_cloud(f, params, sampler_timings) for f in frames]
+        merged = merge_samples(frames, clouds, params, sampler_timings)
+        t_sampled = time.perf_counter()
+        clusters = process_cloud(merged.points, merged.viewpoint, merged.view_axis, params)
+        profiles, _ = profile(clusters, self.mode, [], params)
+        t2 = time.perf_counter()
+        object_points = int(np.isin(clusters.labels, clusters.selected).sum())
+        if not profiles:
+            raise EvaluationError(f"run {run}: no profile in mode {self.mode} "
+                                  f"({object_points} object points)")
+        points = np.concatenate([p.points for p in profiles])
+        normals = np.concatenate([p.normals for p in profiles])
+        ids = np.concatenate([np.full(len(p.points), i, np.int32) for i, p in enumerate(profiles)])
+        targets = plan_targets(points, normals, ids, self.target_params)
+        t3 = time.perf_counter()
+        if len(targets):
+            planned = plan_path(self.solver, f"eval-{run}", targets.camera_poses, self.q_start,
+                                self.limits, "camera", self.config.motion.free_roll,
+                                self.config.motion.unreachable_policy, params.tgt_motion_delay)
+            reachable = planned.ik.success_rate
+            jump, cycle = planned.message.max_joint_jump_rad, planned.message.cycle_time_s
+        else:
+            reachable, jump, cycle = 0.0, 0.0, 0.0
+        t4 = time.perf_counter()
+        timings = {"capture": 1e3 * (t1 - t0), "perception": 1e3 * (t2 - t1),
+                   "targets": 1e3 * (t3 - t2), "ik": 1e3 * (t4 - t3),
+                   "total": 1e3 * (t4 - t0)}
+        # score_path's figures, from one scorer kept over the runs (the truth is fixed)
+        if len(targets):
+            errors = self.scorer.axis_errors(targets.camera_poses, params.z_offset)
+        else:
+            errors = AxisErrors(np.zeros(0, bool), np.zeros(0), np.zeros(0), np.zeros(0))
+        coverage = self.scorer.coverage(targets.camera_poses, self.T_start_camera,
+                                        params.z_offset, self.score_camera, self.coverage_samples,
+                                        seed)
+        timings["score"] = 1e3 * (time.perf_counter() - t4)
+        return RunResult(
+            run=run, seed=seed, cloud_points=len(merged.points), object_points=object_points,
+            profile_points=len(points), targets=len(targets), reachable_fraction=reachable,
+            max_joint_jump_rad=jump, cycle_time_s=cycle, path_length_m=targets.path_length_m
+            if len(targets) > 1 else 0.0,
+            sampling_time_s=(self.samples - 1) / self.config.camera.fps + (t_sampled - t1),
+            normal_errors_deg=errors.normal_error_deg,
+            standoff_errors_mm=errors.standoff_error_mm[errors.hit],
+            axis_misses=int((~errors.hit).sum()), coverage=coverage.fraction, timings_ms=timings,
+            strobe_lit_frames=lit)
+
+
+def evaluate(scene: str | Scene, config: Config, mode: str | None = None,
+             samples: int | None = None, runs: int = 1, seed: int = 0,
+             progress: Callable[[str], None] | None = None,
+             occlude_robot: bool = True) -> tuple[dict[str, Any], list[RunResult]]:
+    """Run the pipeline `runs` times (noise seeds seed, seed+1, ...) and summarise.
+
+    Per-target errors are pooled over all runs; coverage, reachable fraction, joint jump,
+    cycle time and path length are means over runs; timings are medians over runs.
+    """
+    if runs < 1:
+        raise EvaluationError(f"runs must be at least 1, got {runs}")
+    if isinstance(scene, str):
+        scene = load_scene(scene)
+    mode = mode or config.pipeline.profile_mode
+    samples = samples or config.pipeline.samples
+    evaluator = Evaluator(scene, config, mode, samples, occlude_robot=occlude_robot)
+    results: list[RunResult] = []
+    for i in range(runs):
+        r = evaluator.run(i, seed + i)
+        results.append(r)
+        if progress is not None:
+            t = r.timings_ms
+            progress(f"[eval] {scene.name} run {i + 1}/{runs} (seed {r.seed}): "
+                     f"{r.cloud_points} cloud points, {r.object_points} object points, "
+                     f"{r.profile_points} profile points, {r.targets} targets, "
+                     f"{r.reachable_fraction:.0%} reachable, coverage {r.coverage:.2f}; "
+                     f"capture {t['capture']:.0f} ms, perception {t['perception']:.0f} ms, "
+                     f"targets {t['targets']:.0f} ms, IK {t['ik']:.0f} ms, "
+                     f"score {t['score']:.0f} ms")
+    return summarise(scene, config, mode, samples, seed, evaluator, results), results
+
+
+def summarise(scene: Scene, config: Config, mode: str, samples: int, seed: int,
+              evaluator: Evaluator, results: list[RunResult]) -> dict[str, Any]:
+    """OUT.json of `surfpath eval`: the keys issue 9 lists, then the context."""
+    normal = np.concatenate([r.normal_errors_deg for r in results])
+    standoff = np.concatenate([r.standoff_errors_mm for r in results])
+
+    def mean(name: str) -> float:
+        return float(np.mean([getattr(r, name) for r in results]))
+
+    timings = {k: float(np.median([r.timings_ms[k] for r in results]))
+               for k in (*STAGES, "score")}
+    return {
+        "targets": results[-1].targets,
+        "reachable_fraction": mean("reachable_fraction"),
+        "normal_error_deg": stats(normal),
+        "standoff_error_mm": stats(standoff),
+        "coverage": mean("coverage"),
+        "max_joint_jump_rad": mean("max_joint_jump_rad"),
+        "cycle_time_s": mean("cycle_time_s"),
+        "path_length_m": mean("path_length_m"),
+        "runs": [r.targets for r in results],
+        "timings_ms": timings,
+        "axis_misses": int(sum(r.axis_misses for r in results)),
+        "scene": str(scene.path),
+        "mode": mode,
+        "samples": samples,
+        "seed": seed,
+        "z_offset": config.pipeline.z_offset,
+        "smooth_normals": evaluator.smooth_normals,
+        "per_run": [r.summary() for r in results],
+    }
