@@ -47,11 +47,11 @@ def test_camera_service_streams_follows_joints_and_answers_captures(make_bus, po
         assert infos[0].width == 640 and infos[0].depth_scale == 0.001
 
         # the stream keeps its rate while a subscriber handles one frame per 0.5 s
-        n0, t0 = len(frames), time.monotonic()
+        n0, s0, t0 = len(frames), len(slow_seen), time.monotonic()
         time.sleep(2.0)
         rate = (len(frames) - n0) / (time.monotonic() - t0)
         assert rate > 8.0, rate  # 30 fps wanted; the shared 2-core machine is slower
-        assert len(slow_seen) <= 6
+        assert len(slow_seen) - s0 <= 6
 
         # a capture: consecutive fresh frames 1/fps apart
         request = CaptureRequest(request_id="cap-1", samples=4)

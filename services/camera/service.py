@@ -29,7 +29,7 @@ from common.service import service_main
 log = logging.getLogger("camera")
 
 MAX_SAMPLES = 300
-RESYNC_AFTER_S = 1.0  # fall this far behind the clock and it restarts from now
+RESYNC_AFTER_S = 0.25  # fall this far behind the clock and it restarts from now
 LOG_EVERY_S = 10.0
 
 
@@ -142,10 +142,14 @@ class CameraService:
                 wait = stamp - time.time()
                 if wait > 0 and self._stop.wait(wait):
                     break
-                if time.time() - stamp > RESYNC_AFTER_S:
+                # a capture in progress keeps its frames 1/fps apart; resync after it
+                with self._captures_lock:
+                    capturing = bool(self._captures)
+                if time.time() - stamp > RESYNC_AFTER_S and not capturing:
                     self.resyncs += 1
-                    log.warning("render fell %.2f s behind the %.0f fps clock; resyncing",
-                                time.time() - stamp, self.fps)
+                    if self.resyncs == 1:  # later ones are counted in the periodic log
+                        log.warning("render fell %.2f s behind the %.0f fps clock; resyncing",
+                                    time.time() - stamp, self.fps)
                     start = time.time() - seq * period
                     stamp = start + seq * period
             t0 = time.perf_counter()
