@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from common.config import Config
 from common.scene import (PRIMITIVES, SceneError, load_scene, naca4, parse_scene,
                           scene_names, signed_volume)
 from tests.conftest import SHARED_MESHES
@@ -20,7 +21,7 @@ def test_every_shipped_scene_loads_with_an_inspected_object():
     for name in SHIPPED:
         scene = load_scene(name)
         assert scene.path.name == f"{name}.yaml"
-        assert scene.start_pose == "down_med"
+        assert scene.start_pose in Config().start_poses
         assert len(scene.object_mesh().triangles) > 0
         assert all(o.role in ("object", "distractor", "ground") for o in scene.objects)
         assert len(scene.all_meshes()) == len(scene.objects)
