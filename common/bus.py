@@ -233,6 +233,9 @@ class Bus:
         self._error_pub = Publisher(self, self.keys.error, m.ErrorReport, stream=False)
         self._token: Any = None
         self.errors_reported = 0
+        self._alive: set[str] | None = None
+        self._alive_lock = threading.Lock()
+        self._alive_sub: Any = None
 
     def announce(self) -> None:
         """Declare this service alive (its liveliness token); call once it is ready."""
@@ -296,7 +299,28 @@ class Bus:
             self.report_error(key, f"{type(exc).__name__}: {exc}",
                               getattr(arg, "request_id", "") if isinstance(arg, m.Message) else "")
 
+    def track_alive(self) -> None:
+        """Follow liveliness tokens as they come and go, so `alive_services` is instant."""
+        if self._alive_sub is not None:
+            return
+        with self._alive_lock:
+            self._alive = set()
+
+        def on_token(sample: zenoh.Sample) -> None:
+            name = str(sample.key_expr).rsplit("/", 1)[-1]
+            with self._alive_lock:
+                if sample.kind == zenoh.SampleKind.DELETE:
+                    self._alive.discard(name)
+                else:
+                    self._alive.add(name)
+
+        self._alive_sub = self.session.liveliness().declare_subscriber(
+            self.keys.alive("*"), on_token, history=True)
+
     def alive_services(self, timeout: float = 1.0) -> set[str]:
+        if self._alive is not None:
+            with self._alive_lock:
+                return set(self._alive)
         names = set()
         for reply in self.session.liveliness().get(self.keys.alive("*"), timeout=timeout):
             if reply.ok is not None:
@@ -320,6 +344,8 @@ class Bus:
             except Exception:
                 log.debug("undeclare failed", exc_info=True)
         self._closables.clear()
+        if self._alive_sub is not None:
+            self._alive_sub.undeclare()
         # Closing a Zenoh session has hung in some binding versions: bound the wait.
         done = threading.Event()
 

@@ -25,7 +25,7 @@ import msgpack
 import numpy as np
 
 Scalar = str | int | float | bool | None
-Params = dict[str, Any]  # values: scalars or lists of scalars
+Params = dict[str, Any]  # values: JSON-like (scalars, lists, maps with string keys)
 
 
 class MessageError(ValueError):
@@ -309,6 +309,10 @@ def _coerce(value: Any, hint: Any) -> Any:
 def _coerce_param(value: Any) -> Any:
     if isinstance(value, (list, tuple)):
         return [_coerce_param(v) for v in value]
+    if isinstance(value, dict):
+        if not all(isinstance(k, str) for k in value):
+            raise TypeError("parameter maps need string keys")
+        return {k: _coerce_param(v) for k, v in value.items()}
     if isinstance(value, np.generic):
         value = value.item()
     if value is None or isinstance(value, (str, bool, int)):
@@ -317,7 +321,7 @@ def _coerce_param(value: Any) -> Any:
         if not math.isfinite(value):
             raise TypeError("expected a finite number")
         return value
-    raise TypeError(f"parameter values must be scalars or lists, got {type(value).__name__}")
+    raise TypeError(f"parameter values must be JSON-like, got {type(value).__name__}")
 
 
 def _array_schema(spec: ArraySpec) -> dict[str, Any]:
@@ -340,14 +344,14 @@ def _array_schema(spec: ArraySpec) -> dict[str, Any]:
     }
 
 
-_PARAM_SCALAR = {"type": ["string", "number", "boolean", "null"]}
+_PARAM_VALUE = {"type": ["string", "number", "boolean", "null", "array", "object"]}
 
 
 def _type_schema(hint: Any) -> dict[str, Any]:
     origin = typing.get_origin(hint)
     args = typing.get_args(hint)
     if hint is Any:
-        return {"anyOf": [_PARAM_SCALAR, {"type": "array", "items": _PARAM_SCALAR}]}
+        return _PARAM_VALUE
     if origin in (types.UnionType, typing.Union):
         return {"anyOf": [_type_schema(a) for a in args]}
     if hint is type(None):

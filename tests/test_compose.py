@@ -47,11 +47,11 @@ def test_start_order_puts_dependencies_first():
 
 def test_supervisord_programs_follow_the_compose_file(tmp_path: Path):
     services = select(load_compose(ROOT / "compose.yaml", env={}), [])
-    conf = supervisord_conf(services, tmp_path, {"SURFPATH__BUS__PREFIX": '"x"'})
+    conf = supervisord_conf(services, tmp_path)
     for name in services:
         assert f"[program:{name}]" in conf
     assert "autorestart=unexpected" in conf and "autorestart=true" in conf
-    assert 'SURFPATH__BUS__PREFIX="\\"x\\""' in conf
+    assert "PYTHONUNBUFFERED='1'" in conf
 
 
 def test_bad_compose_files_are_named(tmp_path: Path):

@@ -77,6 +77,7 @@ def run_session(bus: Bus, command: str, args: dict[str, Any], timeout: float,
                 statuses.append(msg)
                 cond.notify_all()
 
+    bus.track_alive()
     bus.subscribe(bus.keys.session_status, m.SessionStatus, on_status, queue_size=256)
     commands = bus.publisher(bus.keys.session_command, m.SessionCommand)
     missing = bus.wait_for_services(["session"], timeout=15)
@@ -86,6 +87,7 @@ def run_session(bus: Bus, command: str, args: dict[str, Any], timeout: float,
     commands.put(m.SessionCommand(request_id=request_id, command=command, args=args))
     seen = 0
     deadline = time.monotonic() + timeout
+    next_check, missing_since = time.monotonic() + 1.0, None
     while True:
         with cond:
             cond.wait_for(lambda: len(statuses) > seen, timeout=0.5)
@@ -100,10 +102,17 @@ def run_session(bus: Bus, command: str, args: dict[str, Any], timeout: float,
             echo(f"[{status.step:<10}] {status.message}")
             if status.state in ("done", "failed"):
                 return status
-        if time.monotonic() > deadline:
+        now = time.monotonic()
+        if now > deadline:
             raise TimeoutError(f"no session progress within {timeout:.0f} s")
-        if "session" not in bus.alive_services(timeout=0.3):
-            raise RuntimeError("the session service stopped during the session")
+        if now > next_check:  # a liveliness query can miss under load: need 3 s of absence
+            next_check = now + 1.0
+            if "session" in bus.alive_services(timeout=1.0):
+                missing_since = None
+            elif missing_since is None:
+                missing_since = now
+            elif now - missing_since > 3.0:
+                raise RuntimeError("the session service stopped during the session")
 
 
 def print_summary(summary: dict[str, Any], echo: Callable[[str], None] = print) -> None:

@@ -110,12 +110,17 @@ class InspectionSession:
                                      message=message, progress=progress, outcome=outcome))
 
     def _await(self, step: str, service: str, cls: type[m.Message], request_id: str,
-               send: Callable[[], None]) -> Any:
-        """Send, then wait for the result; re-send once the service is back after a loss."""
+               send: Callable[[], None], resend: bool = True,
+               timeout: float | None = None, progress: float = 0.0) -> Any:
+        """Send, then wait for the result; re-send once the service is back after a loss
+        (only for steps that are safe to repeat: never a motion)."""
         send()
-        deadline = time.monotonic() + self.config.session.step_timeout_s
+        timeout = timeout or self.config.session.step_timeout_s
+        started = time.monotonic()
+        deadline = started + timeout
         lost_since: float | None = None
-        next_check = time.monotonic() + 0.5
+        next_check = started + 0.5
+        next_heartbeat = started + 5.0
         while True:
             if self._cancelled.is_set():
                 raise Cancelled(step)
@@ -126,23 +131,29 @@ class InspectionSession:
             if err is not None:
                 raise StepFailed(step, err.service, err.reason)
             now = time.monotonic()
+            if now >= next_heartbeat:  # long steps (execution) still show progress
+                next_heartbeat = now + 5.0
+                self.report(step, f"waiting for {service} ({now - started:.0f} s)", progress)
             if now >= next_check:
                 next_check = now + 0.5
-                alive = service in self.bus.alive_services(timeout=0.3)
+                alive = service in self.bus.alive_services()
                 if not alive and lost_since is None:
                     lost_since = now
                     log.warning("[%s] %s is not alive; waiting for it to come back", step, service)
                 elif alive and lost_since is not None:
+                    if not resend:
+                        raise StepFailed(step, service, f"service {service} restarted during "
+                                         f"the step; not repeating it")
                     log.warning("[%s] %s is back; asking again", step, service)
                     lost_since = None
-                    deadline = now + self.config.session.step_timeout_s
+                    deadline = now + timeout
                     send()
                 if lost_since is not None and now - lost_since > LOST_SERVICE_S:
                     raise StepFailed(step, service, f"service {service} is not running "
                                      f"(gone for {now - lost_since:.0f} s)")
             if now > deadline:
                 raise StepFailed(step, service, f"no answer from {service} within "
-                                 f"{self.config.session.step_timeout_s:.0f} s")
+                                 f"{timeout:.0f} s")
             self.inbox.wait(0.05)
 
     def _timed(self, name: str, t0: float) -> float:
@@ -160,7 +171,8 @@ class InspectionSession:
         cid = f"{self.request_id}-move-{uuid.uuid4().hex[:6]}"
         self.report("start_pose", f"moving to {start_pose}", 0.05)
         result = self._await("start_pose", "motion", m.MotionResult, cid, lambda: self._motion.put(
-            m.MotionCommand(request_id=cid, command="move_to", start_pose=start_pose)))
+            m.MotionCommand(request_id=cid, command="move_to", start_pose=start_pose)),
+            resend=False)
         if result.status != "completed":
             raise StepFailed("start_pose", "motion", f"move to {start_pose} {result.status}: "
                              f"{result.reason}")
@@ -264,7 +276,10 @@ class InspectionSession:
         cid = f"{rid}-exec"
         self.report("execute", f"executing {int(plan.reachable.sum())} targets", 0.75)
         result = self._await("execute", "motion", m.MotionResult, cid, lambda: self._motion.put(
-            m.MotionCommand(request_id=cid, command="execute", plan_request_id=plan.request_id)))
+            m.MotionCommand(request_id=cid, command="execute", plan_request_id=plan.request_id)),
+            resend=False, progress=0.8,
+            timeout=self.config.session.step_timeout_s + 1.5 * (
+                plan.cycle_time_s / self.config.motion.sim_speed))
         self._timed("execute", t0)
         self.summary["executed_targets"] = (self.summary.get("executed_targets", 0)
                                             + result.executed_targets)

@@ -38,6 +38,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--viewer", action="store_true", help="open a live Rerun viewer")
     parser.add_argument("--out", type=Path, help="output folder (default recordings/demo-TIME)")
     parser.add_argument("--port", type=int, help="bus port (default: a free one)")
+    parser.add_argument("--speed", type=float, default=4.0,
+                        help="simulated arm speed-up (default 4; 1 is real time)")
     parser.add_argument("--timeout", type=float, default=180.0)
     args = parser.parse_args(argv)
     log = setup_logging("demo")
@@ -47,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     port = args.port or _free_port()
     endpoint = f'["tcp/127.0.0.1:{port}"]'
     overrides = [*args.overrides, f"bus.router_listen={endpoint}", f"bus.connect={endpoint}",
-                 f"camera.scene={json.dumps(scene)}"]
+                 f"camera.scene={json.dumps(scene)}", f"motion.sim_speed={args.speed}"]
     try:
         config = config_from_args(argparse.Namespace(config=args.config, overrides=overrides))
         services = select(load_compose(), ["viewer"] if args.viewer else [])
@@ -57,7 +59,8 @@ def main(argv: list[str] | None = None) -> int:
     env = bus_env_for(config)
     env.update({"SURFPATH__CAMERA__SCENE": json.dumps(scene),
                 "SURFPATH__RECORDER__DIRECTORY": json.dumps(str(out)),
-                "SURFPATH__SESSION__PATHS_DIRECTORY": json.dumps(str(out))})
+                "SURFPATH__SESSION__PATHS_DIRECTORY": json.dumps(str(out)),
+                "SURFPATH__MOTION__SIM_SPEED": str(args.speed)})
     if args.config:
         env["SURFPATH_CONFIG"] = str(Path(args.config).resolve())
     services_log = out / "services.log"

@@ -28,6 +28,7 @@ class SessionService:
         self._answer_cond = threading.Condition()
 
     def start(self) -> None:
+        self.bus.track_alive()
         self.inbox = Inbox(self.bus)
         self._status = self.bus.publisher(self.bus.keys.session_status, m.SessionStatus)
         self.bus.subscribe(self.bus.keys.session_command, m.SessionCommand, self.on_command,

@@ -137,8 +137,7 @@ def select(services: dict[str, ComposeService], profiles: list[str],
     return chosen
 
 
-def supervisord_conf(services: dict[str, ComposeService], run_dir: Path,
-                     extra_env: dict[str, str]) -> str:
+def supervisord_conf(services: dict[str, ComposeService], run_dir: Path) -> str:
     order = start_order(services)
     lines = [
         "[supervisord]", "nodaemon=true", f"logfile={run_dir / 'supervisord.log'}",
@@ -151,10 +150,11 @@ def supervisord_conf(services: dict[str, ComposeService], run_dir: Path,
     for priority, name in enumerate(order, start=1):
         svc = services[name]
         command = [sys.executable if c == "python" else c for c in svc.command]
-        env = {**svc.environment, **extra_env}
-        env = {k: v for k, v in env.items() if v != ""}
-        env_text = ",".join(f'{k}="{v.replace("%", "%%").replace(chr(34), chr(92) + chr(34))}"'
-                            for k, v in sorted(env.items()))
+        env = {k: v for k, v in svc.environment.items() if v != ""}
+        for key, value in env.items():
+            if "'" in value:
+                raise ComposeError(f"service {name}: environment {key} contains a single quote")
+        env_text = ",".join(f"{k}='{v.replace('%', '%%')}'" for k, v in sorted(env.items()))
         lines += [
             f"[program:{name}]",
             f"command={shlex.join(command).replace('%', '%%')}",
@@ -176,6 +176,9 @@ def supervisord_conf(services: dict[str, ComposeService], run_dir: Path,
         if env_text:
             lines.append(f"environment={env_text}")
         lines.append("")
+    # One group: supervisord starts its programs in priority order and stops them all at
+    # once, so a stop takes the slowest service's time, not the sum of all.
+    lines += ["[group:surfpath]", f"programs={','.join(order)}", ""]
     return "\n".join(lines)
 
 
@@ -187,7 +190,8 @@ class Stack:
         self.services = services
         self.run_dir = Path(tempfile.mkdtemp(prefix="surfpath-up-"))
         self.conf = self.run_dir / "supervisord.conf"
-        self.conf.write_text(supervisord_conf(services, self.run_dir, extra_env))
+        self.conf.write_text(supervisord_conf(services, self.run_dir))
+        self.env = {**os.environ, **extra_env}  # the programs inherit supervisord's environment
         self.log_file = log_file
         self.proc: subprocess.Popen | None = None
 
@@ -195,7 +199,7 @@ class Stack:
         out = open(self.log_file, "ab") if self.log_file else None
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "supervisor.supervisord", "-c", str(self.conf)],
-            cwd=ROOT, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
+            cwd=ROOT, env=self.env, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
 
     def wait_ready(self, bus: Bus, timeout: float) -> set[str]:
         return bus.wait_for_services(self.services, timeout)
@@ -207,7 +211,7 @@ class Stack:
         return result.stdout
 
     def pid_of(self, name: str) -> int | None:
-        text = self.ctl("pid", name).strip()
+        text = self.ctl("pid", f"surfpath:{name}").strip()
         return int(text) if text.isdigit() and int(text) > 0 else None
 
     def stop(self, timeout: float = 5.0) -> float:
@@ -302,8 +306,11 @@ def status_main(argv: list[str] | None = None) -> int:
         time.sleep(0.5)
         alive = bus.alive_services(timeout=2.0)
     for name in start_order(services):
-        print(f"  {name:<10} {'alive' if name in alive else 'not running'}")
+        state = "alive" if name in alive else "not running"
+        if services[name].profiles and name not in alive:
+            state += f" (started with: surfpath up --{services[name].profiles[0]})"
+        print(f"  {name:<10} {state}")
     others = sorted(a for a in alive if a not in services and not a.startswith("status-"))
     if others:
         print(f"  also on the bus: {', '.join(others)}")
-    return 0 if set(services) - {"viewer"} <= alive else 1
+    return 0 if {n for n, s in services.items() if not s.profiles} <= alive else 1

@@ -1,0 +1,118 @@
+"""End to end: every service of compose.yaml under supervisord, real inspections.
+
+These start the real processes the way users do (`surfpath up` / `surfpath demo`), on a
+free loopback port, and check the summary and the recorded MCAP.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from mcap.stream_reader import StreamReader
+
+from common.bus import Bus
+from common.config import load_config
+from conftest import ROOT, bus_overrides, free_port
+from services.session.client import run_session
+from services.session.up import Stack, bus_env_for, load_compose, select
+
+pytestmark = pytest.mark.slow
+
+
+def _channels_and_counts(mcap: Path) -> dict[str, int]:
+    counts: dict[str, int] = {}
+    channels: dict[int, str] = {}
+    with open(mcap, "rb") as fh:
+        for record in StreamReader(fh, skip_magic=False).records:
+            kind = type(record).__name__
+            if kind == "Channel":
+                channels[record.id] = record.topic
+            elif kind == "Message":
+                topic = channels[record.channel_id]
+                counts[topic] = counts.get(topic, 0) + 1
+    return counts
+
+
+@pytest.fixture
+def stack_factory(tmp_path: Path):
+    started: list[Stack] = []
+
+    def start(scene: str, extra: dict[str, str] | None = None):
+        port = free_port()
+        config = load_config(overrides=bus_overrides(port), env={})
+        env = bus_env_for(config)
+        env.update({"SURFPATH__CAMERA__SCENE": json.dumps(scene),
+                    "SURFPATH__RECORDER__DIRECTORY": json.dumps(str(tmp_path / "rec")),
+                    "SURFPATH__SESSION__PATHS_DIRECTORY": json.dumps(str(tmp_path / "paths")),
+                    "SURFPATH__SESSION__STEP_TIMEOUT_S": "20"})
+        env.update(extra or {})
+        stack = Stack(select(load_compose(), []), env, log_file=tmp_path / "services.log")
+        stack.start()
+        started.append(stack)
+        bus = Bus(config, "test")
+        missing = set(stack.services)
+        deadline = time.monotonic() + 120
+        while missing and time.monotonic() < deadline:
+            missing = stack.wait_ready(bus, 1.0)
+        assert not missing, (tmp_path / "services.log").read_text()[-4000:]
+        return stack, bus
+
+    yield start
+    for stack in started:
+        stack.stop()
+
+
+def test_demo_command_runs_a_full_inspection(tmp_path: Path):
+    out = tmp_path / "demo"
+    result = subprocess.run([sys.executable, "-m", "common.cli", "demo", "--out", str(out)],
+                            cwd=ROOT, capture_output=True, text=True, timeout=400)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    text = result.stdout
+    for label in ("frames", "points in cloud", "clusters", "profiles", "targets", "reachable",
+                  "path length (m)", "cycle time (s)", "time capture (ms)"):
+        assert label in text, text
+    counts = _channels_and_counts(next(out.glob("*.mcap")))
+    for key in ("sampler/cloud", "profiler/clusters", "profiler/profiles", "targets/targets",
+                "motion/plan", "motion/result", "session/status", "robot/joint_state"):
+        assert counts.get(f"surfpath/{key}", 0) > 0, (key, counts)
+    assert (out / "session.rrd").stat().st_size > 0
+
+
+def test_session_on_a_second_scene_and_recovery_from_a_killed_service(stack_factory,
+                                                                      tmp_path: Path):
+    stack, bus = stack_factory("sphere")
+    final = run_session(bus, "inspect", {"yes": True, "mode": "multi-y", "samples": 3},
+                        timeout=120, echo=lambda s: None)
+    assert final.state == "done", final.message
+    summary = final.outcome["summary"]
+    assert summary["targets"] > 0 and summary["reachable"] > 0 and summary["profiles"] >= 2
+
+    # SIGKILL the profiler mid-session: it is restarted by supervisord and the session
+    # either completes or fails within 10 s naming the profiler; it never hangs.
+    pid = stack.pid_of("profiler")
+    assert pid
+    t0 = time.monotonic()
+    os.kill(pid, signal.SIGKILL)
+    final = run_session(bus, "inspect", {"yes": True, "mode": "centre-x"}, timeout=60,
+                        echo=lambda s: None)
+    took = time.monotonic() - t0
+    if final.state == "failed":
+        assert final.outcome.get("service") == "profiler" and took < 10 + 20, final.outcome
+    else:
+        assert final.state == "done"
+    assert stack.pid_of("profiler") not in (None, pid)  # restarted
+
+    bus.close()
+    took = stack.stop()
+    assert took < 5.0
+    recordings = list((tmp_path / "rec").glob("*.mcap"))
+    assert recordings
+    counts = _channels_and_counts(recordings[0])
+    assert counts.get("surfpath/session/status", 0) > 5
