@@ -39,8 +39,9 @@ def cylinder_cap(radius: float = 0.1, length: float = 0.2, full: bool = False) -
 @given(arrays(np.float64, st.tuples(st.integers(1, 300), st.just(3)),
               elements=st.floats(-1.0, 1.0)), st.sampled_from([0.005, 0.01, 0.037]))
 def test_voxel_downsampling_is_idempotent(points, spacing):
-    once, _ = stages.voxel_downsample(points, spacing)
-    twice, _ = stages.voxel_downsample(once, spacing)
+    once, _, counts = stages.voxel_downsample(points, spacing)
+    twice, _, ones = stages.voxel_downsample(once, spacing)
+    assert counts.sum() == len(points) and np.all(ones == 1)
     assert len(once) <= len(points)
     assert np.allclose(once, twice, atol=1e-12)
     # one point per voxel, every voxel of the input kept
@@ -51,16 +52,16 @@ def test_voxel_downsampling_is_idempotent(points, spacing):
 def test_voxel_downsampling_dense_and_sparse_grids_agree():
     rng = np.random.default_rng(1)
     pts = rng.random((5000, 3)) * 0.5
-    dense, _ = stages.voxel_downsample(pts, 0.01)
+    dense = stages.voxel_downsample(pts, 0.01).points
     far = np.vstack([pts, [[500.0, 500.0, 500.0]]])  # a huge bounding box: the sorting path
-    sparse, _ = stages.voxel_downsample(far, 0.01)
+    sparse = stages.voxel_downsample(far, 0.01).points
     assert np.allclose(dense, sparse[:-1])
     with pytest.raises(ValueError, match="spacing"):
         stages.voxel_downsample(pts, 0.0)
 
 
 def test_normals_are_unit_and_face_the_camera():
-    pts, _ = stages.voxel_downsample(cylinder_cap(), SPACING)
+    pts = stages.voxel_downsample(cylinder_cap(), SPACING).points
     normals = stages.estimate_normals(pts, VIEW, 0.06, 30)
     assert np.allclose(np.linalg.norm(normals, axis=1), 1.0)
     assert (np.einsum("ij,ij->i", normals, VIEW - pts) > 0).all()
@@ -81,7 +82,7 @@ def two_objects_and_noise(seed: int = 0) -> np.ndarray:
 
 
 def test_cluster_count_does_not_depend_on_point_order():
-    pts, _ = stages.voxel_downsample(two_objects_and_noise(), SPACING)
+    pts = stages.voxel_downsample(two_objects_and_noise(), SPACING).points
     labels = stages.cluster(pts, eps=0.05, min_points=10)
     rng = np.random.default_rng(3)
     for _ in range(3):
@@ -93,7 +94,7 @@ def test_cluster_count_does_not_depend_on_point_order():
 
 
 def test_small_clusters_are_discarded_and_ids_go_by_size():
-    pts, _ = stages.voxel_downsample(two_objects_and_noise(), SPACING)
+    pts = stages.voxel_downsample(two_objects_and_noise(), SPACING).points
     labels = stages.cluster(pts, eps=0.05, min_points=3)
     summary = stages.summarise(pts, labels)
     assert summary.sizes[0] > summary.sizes[1]
@@ -102,7 +103,7 @@ def test_small_clusters_are_discarded_and_ids_go_by_size():
 
 
 def test_selection_centred_by_index_by_ids_and_unknown_ids():
-    pts, _ = stages.voxel_downsample(two_objects_and_noise(), SPACING)
+    pts = stages.voxel_downsample(two_objects_and_noise(), SPACING).points
     labels = stages.discard_small(stages.cluster(pts, 0.05, 10), 5, pts)
     s = stages.summarise(pts, labels)
     above_small = np.array([0.33, 0.35 + 0.03, 0.8])
@@ -117,7 +118,7 @@ def test_selection_centred_by_index_by_ids_and_unknown_ids():
 
 
 def flat_object():
-    pts, _ = stages.voxel_downsample(sheet(), SPACING)
+    pts = stages.voxel_downsample(sheet(), SPACING).points
     return pts, np.tile([0.0, 0.0, 1.0], (len(pts), 1))
 
 
@@ -175,7 +176,7 @@ def test_cluster_trim_shrinks_both_ends():
 
 
 def test_a_curved_section_is_followed_around_not_sorted():
-    pts, _ = stages.voxel_downsample(cylinder_cap(full=True), SPACING)
+    pts = stages.voxel_downsample(cylinder_cap(full=True), SPACING).points
     normals = stages.estimate_normals(pts, np.array([0.4, 0.0, 0.2]), 0.06, 30)
     ring = make_profiles(pts, normals, "centre-x", SPACING)[0]
     steps = np.linalg.norm(np.diff(ring.points, axis=0), axis=1)
@@ -188,7 +189,7 @@ def test_a_curved_section_is_followed_around_not_sorted():
 
 
 def test_auto_picks_the_direction_the_normals_turn_in():
-    pts, _ = stages.voxel_downsample(cylinder_cap(), SPACING)
+    pts = stages.voxel_downsample(cylinder_cap(), SPACING).points
     normals = stages.estimate_normals(pts, VIEW, 0.06, 30)
     assert auto_axis(normals) == "x"  # the section curves along y: slices across x
     turned = pts[:, [1, 0, 2]]
@@ -209,3 +210,26 @@ def test_pipeline_errors_are_perception_errors():
         profile(result, "centre-x", [3], params)
     profiles, timings = profile(result, "multi-y", [0], params)
     assert len(profiles) in (40, 41) and set(timings) == {"select", "profiles"}
+
+
+def test_points_behind_the_surface_are_hidden_and_visible_ones_kept():
+    top = stages.voxel_downsample(sheet(), SPACING).points
+    below = top[::3] - [0.0, 0.0, 0.08]  # seen "through" the sheet: hidden
+    beside = np.array([[0.8, 0.5, 0.0]])  # lower, but nothing in front of it
+    # a steep wall beside the sheet, its normal about 65 deg from the line of sight
+    t = np.arange(0, 0.1, 0.004)
+    a, b = np.meshgrid(t, t)
+    wall = np.stack([0.35 + a.ravel() * np.cos(np.radians(65)), b.ravel() - 0.45,
+                     0.05 + a.ravel() * np.sin(np.radians(65))], axis=1)
+    wall = stages.voxel_downsample(wall, SPACING).points
+    cloud = np.vstack([top, below, beside, wall])
+    kept = stages.visible_from(cloud, VIEW, np.array([0.0, 0.0, -1.0]), SPACING)
+    n_top, n_below = len(top), len(below)
+    assert set(range(n_top)) <= set(kept.tolist())
+    assert not set(range(n_top, n_top + n_below)) & set(kept.tolist())
+    assert n_top + n_below in kept
+    assert set(range(n_top + n_below + 1, len(cloud))) <= set(kept.tolist())
+    # shuffling the points changes nothing
+    perm = np.random.default_rng(0).permutation(len(cloud))
+    assert sorted(perm[stages.visible_from(cloud[perm], VIEW, [0, 0, -1.0], SPACING)]) == \
+        sorted(kept.tolist())

@@ -42,14 +42,15 @@ def process_cloud(points: np.ndarray, viewpoint: np.ndarray, view_axis: np.ndarr
     if view_axis is None:  # a cloud without its camera axis: look at the cloud's centroid
         view_axis = points.mean(axis=0) - viewpoint
     with timings.stage("voxel_downsample"):
-        pts, _ = stages.voxel_downsample(points, params.spacing)
+        pts, _, counts = stages.voxel_downsample(points, params.spacing)
     _emit(hook, "voxel_downsample", pts, None)
     with timings.stage("hidden_point_removal"):
-        pts = pts[stages.hidden_point_removal(pts, viewpoint)]
+        visible = stages.visible_from(pts, viewpoint, view_axis, params.spacing)
+        pts, counts = pts[visible], counts[visible]
     _emit(hook, "hidden_point_removal", pts, None)
     with timings.stage("normals"):
         normals = stages.estimate_normals(pts, viewpoint, params.normal_radius,
-                                          params.normal_max_nn)
+                                          params.normal_max_nn, weights=counts)
     _emit(hook, "normals", pts, normals)
     with timings.stage("dbscan"):
         labels = stages.cluster(pts, params.eps, params.min_points)

@@ -1,17 +1,21 @@
 """The profiler's cloud stages (Alg. 1 steps 5 and 6): clean, downsample, normals, clusters.
 
-    voxel_downsample -> hidden_point_removal -> estimate_normals -> cluster -> discard_small
+    voxel_downsample -> visible_from (hidden point removal) -> estimate_normals -> cluster
     -> select_clusters
 
 Flying pixels and hidden points, done cheaply. The thesis runs Open3D's hidden point
-removal (HPR) on the full merged cloud: about 2.7 s on 300k points. On a cloud seen from
-one viewpoint nearly every point is visible by construction; what HPR removes there is
-mostly the "flying" points interpolated across occlusion edges. So surfpath does two cheap
-things instead: (1) the sampler masks flying pixels per frame at depth discontinuities
-(`services.sampler.stages.flying_pixel_mask`, a few ms per 640x480 frame), and (2) HPR runs
-here on the voxelised cloud (a few thousand points, a few ms) instead of before the voxel
-grid, removing what is still behind the visible surface as seen from the camera. Order of
-voxel grid and HPR is swapped relative to Alg. 1 for that reason.
+removal (HPR, Katz et al.) on the full merged cloud: about 2.7 s on 300k points. On a cloud
+seen from one viewpoint nearly every point is visible by construction; what is not are the
+"flying" points interpolated across occlusion edges and the odd point seen through a gap
+behind a surface. surfpath does two cheap things instead: (1) the sampler masks flying
+pixels per frame at depth discontinuities (`services.sampler.stages.flying_pixel_mask`,
+about 1 ms per 640x480 frame), and (2) `visible_from`, a z-buffer on the voxelised cloud
+(a couple of thousand points, under 1 ms), drops points lying behind the surface nearest
+the camera along their line of sight. HPR itself was measured on the voxelised clouds of
+the shipped scenes and rejected: with its usual radius (100 x the cloud's diameter) it
+removed 35 % of the visible points of the noisy inclined sheet (its flat-cloud weakness),
+and with a larger radius nothing at all. The voxel grid runs first, so step 5's order is
+voxel grid, then visibility.
 
 The voxel grid is anchored at the world origin (not at the cloud's minimum like Open3D's),
 so downsampling is idempotent and the same surface gives the same voxels in every capture.
@@ -21,25 +25,33 @@ Cluster ids are assigned by size (largest first), so they do not depend on point
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import open3d as o3d
+from scipy.spatial import cKDTree
 
 DENSE_VOXELS = 1 << 22  # bounding boxes of up to this many voxels are counted densely
 
 
+class Voxels(NamedTuple):
+    points: np.ndarray  # (V, 3) mean of each occupied voxel, in voxel order
+    normals: np.ndarray | None  # (V, 3) renormalised mean normal, when normals were given
+    counts: np.ndarray  # (V,) points averaged into each voxel
+
+
 def voxel_downsample(points: np.ndarray, spacing: float,
-                     normals: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+                     normals: np.ndarray | None = None) -> Voxels:
     """Average the points (and normals) in each cube of side `spacing` of a world-anchored grid.
 
-    Returns points sorted by voxel; an average stays inside its voxel, so a second pass
-    changes nothing.
+    An average stays inside its voxel, so a second pass changes nothing.
     """
     if spacing <= 0:
         raise ValueError(f"spacing must be positive, got {spacing}")
     points = np.asarray(points, dtype=np.float64)
     if len(points) == 0:
-        return points.reshape(0, 3), None if normals is None else np.zeros((0, 3))
+        return Voxels(points.reshape(0, 3), None if normals is None else np.zeros((0, 3)),
+                      np.zeros(0, dtype=np.int64))
     # Row-wise (3, N) layout: reductions along contiguous rows are several times faster.
     rows = np.ascontiguousarray(points.T)
     cells = np.floor(rows / spacing).astype(np.int64)
@@ -63,7 +75,7 @@ def voxel_downsample(points: np.ndarray, spacing: float,
                                 len(counts))
         norm = np.linalg.norm(out_normals, axis=1, keepdims=True)
         out_normals /= np.where(norm > 0, norm, 1.0)
-    return out, out_normals
+    return Voxels(out, out_normals, counts)
 
 
 def _sum_rows(index: np.ndarray, rows: np.ndarray, n: int) -> np.ndarray:
@@ -71,30 +83,73 @@ def _sum_rows(index: np.ndarray, rows: np.ndarray, n: int) -> np.ndarray:
     return np.stack([np.bincount(index, weights=r, minlength=n) for r in rows], axis=1)
 
 
-def hidden_point_removal(points: np.ndarray, viewpoint: np.ndarray,
-                         radius_factor: float = 100.0) -> np.ndarray:
-    """Indices of the points visible from `viewpoint` (Katz et al., Open3D's HPR)."""
-    if len(points) < 4:
-        return np.arange(len(points))
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    diameter = float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
-    try:
-        _, visible = pcd.hidden_point_removal(np.asarray(viewpoint, dtype=float),
-                                              max(diameter, 1e-3) * radius_factor)
-    except RuntimeError:  # a degenerate (coplanar) hull: nothing is hidden
-        return np.arange(len(points))
-    return np.sort(np.asarray(visible, dtype=np.int64))
+def visible_from(points: np.ndarray, viewpoint: np.ndarray, view_axis: np.ndarray,
+                 spacing: float, depth_tolerance: float | None = None) -> np.ndarray:
+    """Indices of the points not hidden behind others as seen from `viewpoint`.
+
+    Points are projected through a pinhole on the optical axis, scaled to metres at the
+    cloud's median depth. A point is hidden when one of its 16 nearest neighbours in that
+    image, within `spacing`, is more than `depth_tolerance` (default 3 * spacing) nearer the
+    camera: something lies on its line of sight. A surface up to about 70 deg from facing
+    the camera stays whole (its neighbours a voxel apart differ by less in depth).
+    """
+    n = len(points)
+    if n == 0:
+        return np.zeros(0, dtype=np.int64)
+    tol = 3.0 * spacing if depth_tolerance is None else depth_tolerance
+    z_axis = np.asarray(view_axis, dtype=float)
+    z_axis = z_axis / np.linalg.norm(z_axis)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(z_axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x_axis = np.cross(helper, z_axis)
+    x_axis /= np.linalg.norm(x_axis)
+    y_axis = np.cross(z_axis, x_axis)
+    rel = np.asarray(points, dtype=float) - viewpoint
+    depth = rel @ z_axis
+    front = np.flatnonzero(depth > 1e-6)  # behind the camera: not seen at all
+    if len(front) < 2:
+        return front
+    d = depth[front]
+    image = np.stack([rel[front] @ x_axis, rel[front] @ y_axis], axis=1) / d[:, None]
+    image *= float(np.median(d))
+    k = min(16, len(front))
+    dist, idx = cKDTree(image).query(image, k=k, distance_upper_bound=spacing)
+    dist, idx = dist.reshape(len(front), k), idx.reshape(len(front), k)
+    near = np.isfinite(dist)
+    in_front = near & (d[np.where(near, idx, 0)] < d[:, None] - tol)
+    return front[~in_front.any(axis=1)]
 
 
-def estimate_normals(points: np.ndarray, viewpoint: np.ndarray, radius: float,
-                     max_nn: int) -> np.ndarray:
-    """Unit normals (hybrid KD search: `radius`, at most `max_nn` neighbours) facing the camera."""
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=max_nn))
-    normals = np.asarray(pcd.normals)
-    if len(normals) != len(points):  # no neighbours at all: Open3D leaves them out
-        return np.tile([0.0, 0.0, 1.0], (len(points), 1))
-    flip = np.einsum("ij,ij->i", normals, np.asarray(viewpoint) - points) < 0
+def estimate_normals(points: np.ndarray, viewpoint: np.ndarray, radius: float, max_nn: int,
+                     weights: np.ndarray | None = None) -> np.ndarray:
+    """Unit normals facing the camera: PCA over a hybrid neighbourhood (at most `max_nn`
+    neighbours within `radius`, as Open3D's KDTreeSearchParamHybrid), each neighbour
+    weighted by `weights` (the voxel counts).
+
+    Weighting by count matters on the voxelised cloud: a voxel the surface only clips at a
+    corner holds a few noisy samples whose mean is pulled off the surface by the voxel's
+    walls; unweighted, those points tilt the normals by several degrees under sensor noise.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    n = len(points)
+    toward = np.asarray(viewpoint, dtype=float) - points
+    if n < 3:
+        return toward / np.maximum(np.linalg.norm(toward, axis=1, keepdims=True), 1e-12)
+    k = min(max_nn, n)
+    dist, idx = cKDTree(points).query(points, k=k, distance_upper_bound=radius)
+    dist, idx = dist.reshape(n, k), idx.reshape(n, k)
+    found = np.isfinite(dist)
+    idx = np.where(found, idx, 0)
+    w = np.ones(n) if weights is None else np.asarray(weights, dtype=np.float64)
+    w_nb = np.where(found, w[idx], 0.0)
+    nb = points[idx]
+    mean = np.einsum("nk,nkj->nj", w_nb, nb) / w_nb.sum(axis=1, keepdims=True)
+    d = nb - mean[:, None, :]
+    cov = np.einsum("nk,nki,nkj->nij", w_nb, d, d)
+    normals = np.linalg.eigh(cov)[1][:, :, 0]  # eigenvalues ascending: the flattest axis
+    lonely = found.sum(axis=1) < 3  # no plane through fewer than three points: face the camera
+    normals[lonely] = toward[lonely]
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    flip = np.einsum("ij,ij->i", normals, toward) < 0
     normals[flip] *= -1.0
     return normals
 
