@@ -1,0 +1,105 @@
+"""`surfpath eval` end to end in simulation: a sheet from a mesh file anywhere on disk,
+scored against its true mesh; the thesis table's structure; bad input."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+import pytest
+
+from common.cli import main as surfpath
+from services.evaluation.thesis import COLUMNS, SAMPLES
+
+STAGES = ("capture", "perception", "targets", "ik", "total")
+KEYS = ("targets", "reachable_fraction", "normal_error_deg", "standoff_error_mm", "coverage",
+        "max_joint_jump_rad", "cycle_time_s", "path_length_m", "runs", "timings_ms")
+
+
+@pytest.fixture(scope="module")
+def sheet_scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A flat 0.30 x 0.25 m sheet read from a PLY file, tilted 10 deg, in front of the arm."""
+    folder = tmp_path_factory.mktemp("sheet")
+    corners = np.array([[-0.15, -0.125, 0], [0.15, -0.125, 0], [0.15, 0.125, 0],
+                        [-0.15, 0.125, 0]])
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(corners),
+                                     o3d.utility.Vector3iVector([[0, 1, 2], [0, 2, 3]]))
+    o3d.io.write_triangle_mesh(str(folder / "sheet.ply"), mesh)
+    scene = folder / "sheet.yaml"
+    scene.write_text("objects:\n"
+                     "  - name: sheet\n"
+                     "    mesh: sheet.ply\n"
+                     "    pose: [0.45, 0.0, 0.12, 0, 10, 0]\n"
+                     "ground: true\n"
+                     "start_pose: down_med\n")
+    return scene
+
+
+@pytest.fixture(scope="module")
+def sheet_result(sheet_scene: Path, tmp_path_factory: pytest.TempPathFactory) -> dict:
+    out = tmp_path_factory.mktemp("out") / "eval.json"
+    code = surfpath(["eval", "--scene", str(sheet_scene), "--mode", "multi-x", "--runs", "2",
+                     "--seed", "4", "--json", str(out)])
+    assert code == 0
+    return json.loads(out.read_text())
+
+
+def test_eval_writes_every_key_with_sane_values(sheet_result: dict):
+    r = sheet_result
+    assert all(key in r for key in KEYS)
+    assert len(r["runs"]) == 2 and r["targets"] == r["runs"][-1] > 0
+    assert 0.0 <= r["reachable_fraction"] <= 1.0
+    # a flat sheet: the optical axes meet it square and at the standoff
+    for key in ("normal_error_deg", "standoff_error_mm"):
+        assert set(r[key]) == {"median", "p95", "max"}
+        assert 0.0 <= r[key]["median"] <= r[key]["p95"] <= r[key]["max"]
+    assert r["normal_error_deg"]["median"] < 5.0
+    assert r["standoff_error_mm"]["median"] < 10.0
+    assert 0.0 < r["coverage"] <= 1.0
+    assert r["max_joint_jump_rad"] >= 0.0 and r["cycle_time_s"] > 0.0
+    # a multi-x path over a 0.25 m sheet runs back and forth: longer than one sweep
+    assert r["path_length_m"] > 0.25
+    t = r["timings_ms"]
+    assert all(t[k] > 0 for k in STAGES)
+    assert t["total"] >= max(t[k] for k in STAGES[:-1])
+
+
+def test_runs_differ_by_noise_seed(sheet_result: dict, sheet_scene: Path, tmp_path: Path):
+    first, second = sheet_result["per_run"]
+    assert (first["seed"], second["seed"]) == (4, 5)
+    assert first["cloud_points"] != second["cloud_points"]
+    # run 1 of seed 4 is run 0 of seed 5: the same noise, the same plan
+    out = tmp_path / "again.json"
+    assert surfpath(["eval", "--scene", str(sheet_scene), "--mode", "multi-x", "--seed", "5",
+                     "--json", str(out)]) == 0
+    again = json.loads(out.read_text())["per_run"][0]
+    for key in ("cloud_points", "object_points", "profile_points", "targets"):
+        assert again[key] == second[key], key
+
+
+def test_thesis_table_structure(tmp_path: Path, capsys: pytest.CaptureFixture[str]):
+    out = tmp_path / "thesis.json"
+    assert surfpath(["eval", "thesis-table", "--runs", "1", "--json", str(out)]) == 0
+    table = json.loads(out.read_text())
+    for s in SAMPLES:
+        row = table[f"s{s}"]
+        for column in COLUMNS:
+            assert isinstance(row[column], list) and len(row[column]) == 1
+        assert row["points"][0] > 0 and row["profile_points"][0] > 0
+        # s frames at 30 fps: at least (s - 1) / 30 s of waiting
+        assert row["time_s"][0] >= (s - 1) / 30.0
+        assert len(row["thesis"]["targets"]) == 5
+    printed = capsys.readouterr().out
+    assert "(715.2)" in printed and "[thesis] s=10 run 1/1" in printed
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--scene", "no_such_scene"], "no shipped scene"),
+    (["--scene", "sphere", "--mode", "diagonal"], "profile mode 'diagonal'"),
+    (["--scene", "sphere", "--set", "pipeline.spacing=-1"], "pipeline.spacing"),
+])
+def test_bad_input_is_named(argv: list[str], message: str, capsys: pytest.CaptureFixture[str]):
+    assert surfpath(["eval", *argv]) == 2
+    assert message in capsys.readouterr().err
