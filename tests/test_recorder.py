@@ -205,7 +205,7 @@ def test_unwritable_directory_is_reported_and_recorder_stays_alive(make_bus, por
         assert wait_until(lambda: any(e.service == "recorder" for e in errors), 10)
         time.sleep(0.5)
         assert proc.poll() is None
-        assert "recorder" in bus.alive_services()
+        assert not bus.wait_for_services(["recorder"], timeout=5)
     finally:
         log = stop_service(proc)
     reports = [e for e in errors if e.service == "recorder"]

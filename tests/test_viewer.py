@@ -122,11 +122,12 @@ def test_live_viewer_logs_the_bus(make_bus, tmp_path: Path) -> None:
     frames = want.pop("RgbdFrame")
 
     def all_shown() -> bool:
-        return all(scene.logged.get(t, 0) == n for t, n in want.items())
+        return all(scene.logged.get(t, 0) >= n for t, n in want.items())
 
     assert wait_until(all_shown, 15), scene.logged
     viewer.stop()
     rec.disconnect()
+    assert scene.logged["ErrorReport"] == 2  # the sent one and the viewer's own report
     # Live frames go through a 2-deep dropping queue: the newest are shown.
     assert 1 <= scene.logged["RgbdFrame"] <= frames
     assert bus.errors_reported >= 1  # the bad payload was reported, the viewer went on

@@ -192,7 +192,7 @@ def _sleep_until(due: float, stop: threading.Event) -> None:
     if remaining > SPIN_S:
         stop.wait(remaining - SPIN_S)
     while time.monotonic() < due and not stop.is_set():
-        pass
+        time.sleep(0)  # yields the GIL to the session's threads while spinning
 
 
 def main(argv: list[str] | None = None) -> int:

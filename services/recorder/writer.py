@@ -56,7 +56,6 @@ class FileStats:
 class RecorderStats:
     messages: int = 0
     payload_bytes: int = 0
-    bytes_written: int = 0  # of closed files, plus the open file's current size
     files: list[Path] = field(default_factory=list)
     skipped_keys: set[str] = field(default_factory=set)
     lost_to_errors: int = 0
@@ -91,7 +90,6 @@ class McapRecorder:
         self._unflushed = 0
         self._unflushed_bytes = 0
         self._last_flush = time.monotonic()
-        self._closed_bytes = 0
 
     @classmethod
     def from_config(cls, config: RecorderConfig, keys: Keys) -> McapRecorder:
@@ -159,11 +157,6 @@ class McapRecorder:
                 self._abandon()
                 raise RecorderError(f"cannot finish recording in {self.directory}: {exc}") from exc
 
-    def bytes_written(self) -> int:
-        with self._lock:
-            current = self._stream.tell() if self._stream is not None else 0
-            return self._closed_bytes + current
-
     # -- internals, called with the lock held
 
     def _open(self) -> None:
@@ -216,7 +209,6 @@ class McapRecorder:
             return
         self._writer.finish()
         self._stream.flush()
-        self._closed_bytes += self._stream.tell()
         self._stream.close()
         log.info("closed %s: %d messages, %.1f MB of payload", self._file.path,
                  self._file.messages, self._file.payload_bytes / 1e6)
