@@ -25,8 +25,15 @@ from common.bus import Bus, run_router
 from common.config import Config, load_config
 from common.geometry import angle_between_deg
 from common.keys import Keys
-from common.messages import (CaptureRequest, Clusters, ErrorReport, PointCloud, ProfileRequest,
-                             Profiles, RgbdFrame)
+from common.messages import (
+    CaptureRequest,
+    Clusters,
+    ErrorReport,
+    PointCloud,
+    ProfileRequest,
+    Profiles,
+    RgbdFrame,
+)
 from common.scene import load_scene
 from services.profiler.pipeline import process_cloud, profile
 from services.profiler.service import ProfilerService
@@ -40,7 +47,7 @@ REQUEST_ID = "recorded-1"
 RECORDED_MODES = ("centre-x", "multi-y")
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def camera(scene: str, overrides: tuple[str, ...] = ()):
     from services.camera.sim import SimulatedCamera
 
@@ -49,14 +56,14 @@ def camera(scene: str, overrides: tuple[str, ...] = ()):
     return SimulatedCamera(sc, config.camera), sc, config
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def rendered(scene: str, n: int, overrides: tuple[str, ...] = ()) -> tuple[RgbdFrame, ...]:
     cam, sc, config = camera(scene, overrides)
     q = np.array(config.start_poses[sc.start_pose].joints)
     return tuple(cam.render(q, seq=i, stamp=1000.0 + i / 30) for i in range(n))
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def clusters_of(scene: str, n: int = 3):
     cfg = load_config(env={}).pipeline
     s = sample(list(rendered(scene, n)), cfg)
@@ -121,13 +128,12 @@ def test_normals_on_the_inclined_sheet_match_its_true_normal_with_noise_on():
 
 def test_every_mode_on_the_rendered_aerofoil():
     _, result, cfg = clusters_of("default")
-    pts, normals = result.object_points(result.selected)
+    pts, _ = result.object_points(result.selected)
     n_x = len(np.unique(np.floor(pts[:, 0] / cfg.spacing)))
     n_y = len(np.unique(np.floor(pts[:, 1] / cfg.spacing)))
     got = {mode: profile(result, mode, [], cfg)[0] for mode in
            ("centre-x", "centre-y", "multi-x", "multi-y", "specific-x:0,7", "specific-y:3", "auto")}
-    assert [(p.axis, p.slice_index) for p in got["centre-x"]] == [("x", n_x // 2)] or \
-        abs(got["centre-x"][0].slice_index - n_x / 2) <= 1
+    assert got["centre-x"][0].axis == "x" and abs(got["centre-x"][0].slice_index - n_x / 2) <= 1
     assert got["centre-y"][0].axis == "y" and abs(got["centre-y"][0].slice_index - n_y / 2) <= 1
     assert len(got["multi-x"]) == n_x and len(got["multi-y"]) == n_y
     assert [(p.axis, p.slice_index) for p in got["specific-x:0,7"]] == [("x", 0), ("x", 7)]
@@ -236,11 +242,11 @@ def test_degenerate_input_is_reported_never_a_crash(make_bus, router):
     cloud_pub = session.publisher(session.keys.cloud, PointCloud)
     time.sleep(0.3)
     capture.put(CaptureRequest(request_id="blank", samples=1))
-    ground = np.array([[0.4, 0.0, 0.0]] * 10, np.float32) + np.arange(10)[:, None] * 1e-3
     view = np.array([0.4, 0.0, 0.6])
-    cloud_pub.put(PointCloud(request_id="sparse", points=ground[::3] * [1, 1, 1], viewpoint=view))
-    pts, _ = clusters_of("default")[0].points, None
-    cloud_pub.put(PointCloud(request_id="good", points=pts, viewpoint=view,
+    specks = np.array([[0.4, 0.0, 0.1], [0.5, 0.2, 0.1], [0.3, -0.2, 0.1]], np.float32)
+    cloud_pub.put(PointCloud(request_id="sparse", points=specks, viewpoint=view))
+    cloud_pub.put(PointCloud(request_id="good", points=clusters_of("default")[0].points,
+                             viewpoint=view,
                              view_axis=np.array([0, 0, -1.0])))
     seen.wait("clusters")
     request.put(ProfileRequest(request_id="good", mode="centre-x", cluster_ids=[4]))
@@ -351,3 +357,25 @@ if __name__ == "__main__":
     if sys.argv[1:] != ["--write-recording"]:
         raise SystemExit("usage: python tests/test_perception.py --write-recording")
     write_recording()
+
+
+def test_the_services_run_as_processes(make_bus, router, port):
+    from conftest import start_service, stop_service
+
+    procs = [start_service("sampler", port), start_service("profiler", port)]
+    try:
+        session = make_bus("session")
+        assert not session.wait_for_services(["sampler", "profiler"], timeout=30)
+        seen = Collector(session)
+        frames = list(rendered("default", 1))
+        serve_camera(make_bus("camera"), frames)
+        time.sleep(0.3)
+        session.publisher(session.keys.capture, CaptureRequest).put(
+            CaptureRequest(request_id="p1", samples=1))
+        session.publisher(session.keys.profile_request, ProfileRequest).put(
+            ProfileRequest(request_id="p1", mode="auto"))
+        got = seen.wait("profiles", timeout=30)[0]
+        assert got.request_id == "p1" and got.axes == ["y"] and len(got.points) > 20
+    finally:
+        logs = [stop_service(p) for p in procs]
+    assert "ready" in logs[0] and "ready" in logs[1]

@@ -11,8 +11,13 @@ from hypothesis.extra.numpy import arrays
 from common.config import PipelineConfig
 from services.profiler import stages
 from services.profiler.pipeline import process_cloud, profile
-from services.profiler.profiles import (ProfileError, auto_axis, make_profiles, parse_mode,
-                                        slice_indices)
+from services.profiler.profiles import (
+    ProfileError,
+    auto_axis,
+    make_profiles,
+    parse_mode,
+    slice_indices,
+)
 from services.sampler.pipeline import PerceptionError
 
 SPACING = 0.01

@@ -12,8 +12,12 @@ from hypothesis import strategies as st
 from common.config import PipelineConfig
 from common.messages import RgbdFrame
 from services.sampler.pipeline import PerceptionError, sample
-from services.sampler.stages import (crop_mask, depth_to_points, flying_pixel_mask,
-                                     select_by_count_histogram)
+from services.sampler.stages import (
+    crop_mask,
+    depth_to_points,
+    flying_pixel_mask,
+    select_by_count_histogram,
+)
 
 H, W, F = 48, 64, 50.0
 K = np.array([[F, 0.0, (W - 1) / 2], [0.0, F, (H - 1) / 2], [0.0, 0.0, 1.0]])
@@ -42,7 +46,7 @@ def test_back_projection_puts_a_plane_where_it_is():
     assert np.allclose(cloud.points[:, 2], 0.15, atol=1e-6)
     # the pixel right of the principal point by F pixels is 0.45 m to the camera's x = world -y
     u, v = int(K[0, 2] + 0.5), int(K[1, 2] + 0.5)
-    row = np.flatnonzero((np.arange(H * W) != 0))  # indices of valid pixels in raster order
+    row = np.flatnonzero(np.arange(H * W) != 0)  # indices of valid pixels in raster order
     idx = np.searchsorted(row, v * W + u)
     expected_y = -(u - K[0, 2]) * 0.45 / F
     expected_x = 0.4 - (v - K[1, 2]) * 0.45 / F
@@ -104,7 +108,7 @@ def test_count_vote_is_a_nonempty_majority(counts):
     kept = select_by_count_histogram(counts)
     bins = math.ceil(len(counts) / 3)
     assert kept and len(kept) >= math.ceil(len(counts) / bins)  # pigeonhole
-    hist, edges = np.histogram(counts, bins=bins)
+    hist, _ = np.histogram(counts, bins=bins)
     assert len(kept) == hist.max()
 
 

@@ -37,7 +37,6 @@ import numpy as np
 from scipy.sparse.csgraph import dijkstra, minimum_spanning_tree
 from scipy.spatial.distance import cdist
 
-
 AXES = {"x": 0, "y": 1}
 MODES = ("centre-x", "centre-y", "multi-x", "multi-y", "specific-x:I,J,...",
          "specific-y:I,J,...", "auto")
@@ -165,7 +164,7 @@ def resample_along(points: np.ndarray, normals: np.ndarray,
     normals interpolated and renormalised."""
     gaps = np.linalg.norm(np.diff(points, axis=0), axis=1)
     along = np.concatenate([[0.0], np.cumsum(gaps)])
-    count = max(2, int(round(along[-1] / spacing)) + 1)
+    count = max(2, round(along[-1] / spacing) + 1)
     at = np.linspace(0.0, along[-1], count)
     out = np.stack([np.interp(at, along, points[:, j]) for j in range(3)], axis=1)
     n = np.stack([np.interp(at, along, normals[:, j]) for j in range(3)], axis=1)

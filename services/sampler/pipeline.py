@@ -3,16 +3,21 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Iterator
 
 import numpy as np
 
 from common.config import PipelineConfig
 from common.messages import RgbdFrame
-from services.sampler.stages import (FrameCloud, crop_mask, depth_to_points, merge_clouds,
-                                     select_by_count_histogram)
+from services.sampler.stages import (
+    FrameCloud,
+    crop_mask,
+    depth_to_points,
+    merge_clouds,
+    select_by_count_histogram,
+)
 
 
 class PerceptionError(ValueError):

@@ -7,7 +7,7 @@ import collections
 import logging
 import threading
 import time
-from typing import Iterator
+from collections.abc import Iterator
 
 import numpy as np
 import zenoh
@@ -159,12 +159,6 @@ class SamplerService:
                  "%s (counts %s), %.1f ms after the last frame", request.request_id,
                  len(frames), source, (t_last - t0) * 1e3, len(cloud.points),
                  cloud.kept_samples, cloud.sample_counts, cloud.timings_ms["after_last_frame"])
-
-    def process(self, request: CaptureRequest, frames: list[RgbdFrame]) -> PointCloud:
-        """Frames already at hand -> the merged cloud (what a capture does, minus the bus)."""
-        timings = Timings()
-        clouds = [frame_cloud(f, self.config.pipeline, timings) for f in frames]
-        return self.merged(request, frames, clouds, timings)
 
     def merged(self, request: CaptureRequest, frames: list[RgbdFrame], clouds: list[FrameCloud],
                timings: Timings) -> PointCloud:
