@@ -108,7 +108,7 @@ class MotionConfig:
     backend: str = param("sim", choices=("sim",))
     position_tolerance_mm: float = param(1.0, lo=0.001, hi=100.0)
     orientation_tolerance_deg: float = param(0.5, lo=0.001, hi=45.0)
-    free_roll: bool = param(False, doc="let the roll about the optical axis vary")
+    free_roll: bool = param(True, doc="roll about the optical axis left free (fixed roll reaches less)")
     roll_tolerance_deg: float = param(180.0, lo=0.0, hi=180.0)
     max_iterations: int = param(100, lo=1, hi=10000)
     unreachable_policy: str = param("skip", choices=("skip", "abort"))

@@ -55,6 +55,9 @@ _STAGE_RAD = math.radians(15.0)
 _STAGE_STEPS = 3
 
 
+_SMALL_JUMP_RAD = 0.5  # a restart solution this close to the previous one is taken at once
+
+
 class IkError(ValueError):
     """A request the solver cannot take (bad frame, bad array shape, bad seed)."""
 
@@ -400,16 +403,24 @@ class IkSolver:
                 starts.extend(self._restart_seeds)
             best: _Attempt | None = None
             steps = 0
-            for start in starts:
+            for k, start in enumerate(starts):
                 attempt = self._solve_one(link, targets[i], start, free_roll)
                 steps += attempt.iterations
                 tc = time.perf_counter()
                 attempt.reason = self._judge(attempt)
                 collision_s += time.perf_counter() - tc
                 if not attempt.reason:
-                    best = attempt
-                    break
-                if best is None or attempt.cost < best.cost:
+                    # Seeded from the previous solution: take it. From a restart seed: keep
+                    # looking for the valid solution nearest the previous one, so the arm
+                    # does not swing through a far configuration between neighbours.
+                    jump = float(np.abs(attempt.q - previous).max())
+                    if k == 0 or jump < _SMALL_JUMP_RAD:
+                        best = attempt
+                        break
+                    if best is None or best.reason or jump < float(np.abs(best.q - previous).max()):
+                        best = attempt
+                    continue
+                if best is None or (best.reason and attempt.cost < best.cost):
                     best = attempt
             q[i] = best.q
             pos_err[i], ang_err[i], roll[i] = (best.position_error_mm,
