@@ -5,8 +5,8 @@ Two figures per s:
 - `pipeline`: the stage functions in one process. Frames 1..s-1 are turned into clouds
   before the clock starts, as the sampler does while the camera takes the next frame; the
   clock runs from the last frame to the profiles (default mode, centre-x).
-- `bus`: the sampler and profiler services on a real Zenoh bus (router, camera queryable
-  answering with pre-rendered frames, a session). The clock runs from the camera sending
+- `bus`: the sampler and profiler services as their own processes on a real Zenoh bus
+  (router, a camera queryable answering with pre-rendered frames at 30 fps, a session). The clock runs from the camera sending
   the last frame to the session receiving the Profiles; the ProfileRequest is sent with the
   capture, so nothing waits on the session. Includes encoding, transport and decoding of
   the merged cloud (s x ~100k points).
@@ -19,9 +19,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import socket
+import subprocess
+import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -30,9 +34,7 @@ from common.config import Config, load_config
 from common.messages import CaptureRequest, ProfileRequest, Profiles, RgbdFrame
 from common.scene import load_scene
 from services.profiler.pipeline import process_cloud, profile
-from services.profiler.service import ProfilerService
 from services.sampler.pipeline import Timings, frame_cloud, merge_samples
-from services.sampler.service import SamplerService
 
 SAMPLES = (1, 5, 10)
 
@@ -69,6 +71,7 @@ def _free_port() -> int:
 
 
 def bus_runs(frames: list[RgbdFrame], samples: tuple[int, ...], repeats: int) -> dict[int, list]:
+    """The sampler and profiler as their own processes, as deployed; camera and session here."""
     port = _free_port()
     ep = f'["tcp/127.0.0.1:{port}"]'
     config = load_config(overrides=[f"bus.router_listen={ep}", f"bus.connect={ep}"], env={})
@@ -76,8 +79,13 @@ def bus_runs(frames: list[RgbdFrame], samples: tuple[int, ...], repeats: int) ->
     router = threading.Thread(target=run_router, args=(config, stop), daemon=True)
     router.start()
     time.sleep(0.3)
-    buses = [Bus(config, name) for name in ("camera", "sampler", "profiler", "session")]
-    camera_bus, sampler_bus, profiler_bus, session = buses
+    env = {**os.environ, "SURFPATH__BUS__ROUTER_LISTEN": ep, "SURFPATH__BUS__CONNECT": ep,
+           "SURFPATH_LOG": "WARNING"}
+    procs = [subprocess.Popen([sys.executable, "-m", f"services.{name}"], env=env,
+                              cwd=Path(__file__).resolve().parents[1])
+             for name in ("sampler", "profiler")]
+    buses = [Bus(config, name) for name in ("camera", "session")]
+    camera_bus, session = buses
     last_sent = {}
 
     def answer(request: CaptureRequest):
@@ -88,8 +96,6 @@ def bus_runs(frames: list[RgbdFrame], samples: tuple[int, ...], repeats: int) ->
             yield frame
 
     camera_bus.queryable(camera_bus.keys.camera_frames_query("d435"), CaptureRequest, answer)
-    SamplerService(sampler_bus, config).start()
-    ProfilerService(profiler_bus, config).start()
     received: dict[str, float] = {}
     done = threading.Condition()
 
@@ -101,9 +107,11 @@ def bus_runs(frames: list[RgbdFrame], samples: tuple[int, ...], repeats: int) ->
     session.subscribe(session.keys.profiles, Profiles, on_profiles)
     capture = session.publisher(session.keys.capture, CaptureRequest)
     request = session.publisher(session.keys.profile_request, ProfileRequest)
-    time.sleep(0.5)
     out: dict[int, list] = {s: [] for s in samples}
     try:
+        missing = session.wait_for_services(["sampler", "profiler"], timeout=60)
+        if missing:
+            raise RuntimeError(f"services did not come up: {sorted(missing)}")
         for s in samples:
             for r in range(repeats + 1):  # the first run warms up
                 rid = f"bench-{s}-{r}"
@@ -115,6 +123,9 @@ def bus_runs(frames: list[RgbdFrame], samples: tuple[int, ...], repeats: int) ->
                 if r:
                     out[s].append((received[rid] - last_sent[rid]) * 1e3)
     finally:
+        for proc in procs:
+            proc.terminate()
+            proc.wait(10)
         for bus in buses:
             bus.close()
         stop.set()

@@ -15,6 +15,7 @@ edge of the field of view where the arm's shadow falls, not at the object's own 
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -53,6 +54,18 @@ def flying_pixel_mask(depth_m: np.ndarray, jump_m: float) -> np.ndarray:
     return flying
 
 
+@functools.lru_cache(maxsize=8)
+def _rays(K_bytes: bytes, shape: tuple[int, int]) -> np.ndarray:
+    """Per-pixel ray directions with unit z in the camera frame, (H * W, 3) float32."""
+    K = np.frombuffer(K_bytes, dtype=np.float64).reshape(3, 3)
+    h, w = shape
+    v, u = np.mgrid[0:h, 0:w]
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones((h, w))], axis=-1)
+    rays = rays.reshape(-1, 3).astype(np.float32)
+    rays.flags.writeable = False
+    return rays
+
+
 def depth_to_points(depth: np.ndarray, K: np.ndarray, depth_scale: float,
                     T_world_camera: np.ndarray, depth_trunc: float,
                     flying_jump_m: float | None = None,
@@ -75,17 +88,14 @@ def depth_to_points(depth: np.ndarray, K: np.ndarray, depth_scale: float,
         flying = flying_pixel_mask(z, flying_jump_m) & valid
         n_flying = int(np.count_nonzero(flying))
         valid &= ~flying
-    v, u = np.nonzero(valid)
-    zv = z[v, u]
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    cam = np.empty((len(zv), 3), dtype=np.float32)
-    cam[:, 0] = (u - cx) * zv / fx
-    cam[:, 1] = (v - cy) * zv / fy
-    cam[:, 2] = zv
+    idx = np.flatnonzero(valid)
+    zv = z.ravel()[idx]
+    cam = _rays(K.tobytes(), depth.shape)[idx]
+    cam *= zv[:, None]
     R = T_world_camera[:3, :3].astype(np.float32)
     t = T_world_camera[:3, 3].astype(np.float32)
     points = cam @ R.T + t
-    colors = (color[v, u] if color is not None
+    colors = (color.reshape(-1, 3)[idx] if color is not None
               else np.zeros((len(zv), 3), dtype=np.uint8))
     return FrameCloud(points=points, colors=colors, valid_pixels=n_valid, flying_pixels=n_flying)
 
