@@ -16,7 +16,8 @@ import json
 import os
 import sys
 import time
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 # (module, headline extractor: its figures -> the table's entries, table keys as issue 9)
 BENCHMARKS: list[tuple[str, Callable[[dict[str, Any]], dict[str, Any]]]] = [
@@ -27,8 +28,9 @@ BENCHMARKS: list[tuple[str, Callable[[dict[str, Any]], dict[str, Any]]]] = [
         "default": f["default"]["fps"],
         # the mesh scene needs the shared Subaru mesh; without it there is no figure
         "mesh": f["subaru"]["fps"] if "subaru" in f else None}}),
+    # median last frame -> profiles through the sampler and profiler services on the bus
     ("benchmarks.bench_perception", lambda f: {
-        "perception_latency_ms": f["perception_latency_ms"]}),
+        "perception_latency_ms": {f"s{s}": f[f"bus_s{s}"]["median_ms"] for s in (1, 5, 10)}}),
     ("benchmarks.bench_ik", lambda f: {"ik_poses_per_s": f["ik_poses_per_s"]}),
     ("benchmarks.bench_recorder", lambda f: {"recorder": {
         "mb_per_s": f["payload_MB_per_s"], "dropped": f["dropped"],
@@ -81,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
             figures = importlib.import_module(module_name).run(quick=args.quick)
             details[short] = figures
             table.update(headline(figures))
-        except Exception as exc:  # one broken benchmark must not hide the others' figures
+        except Exception as exc:  # noqa: BLE001 - one broken benchmark must not hide the others
             what = f"no figure {exc}" if isinstance(exc, KeyError) else str(exc)
             print(f"[bench] {short} FAILED: {type(exc).__name__}: {what}", file=sys.stderr)
             failed.append(short)

@@ -28,7 +28,7 @@ def test_bench_quick_runs_every_benchmark(tmp_path: Path):
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     # from another folder: the installed command must find the benchmarks package
     proc = subprocess.run([str(SURFPATH), "bench", "--quick", "--json", str(out)], cwd=tmp_path,
-                          env=env, capture_output=True, text=True, timeout=240)
+                          env=env, capture_output=True, text=True, timeout=240, check=False)
     assert proc.returncode == 0, proc.stderr[-3000:]
     figures = json.loads(out.read_text())
     assert figures["quick"] is True and figures["failed"] == []
@@ -45,5 +45,5 @@ def test_bench_quick_runs_every_benchmark(tmp_path: Path):
 
 def test_bench_rejects_an_unknown_benchmark():
     proc = subprocess.run([str(SURFPATH), "bench", "--only", "warp"], cwd=ROOT,
-                          capture_output=True, text=True, timeout=60)
+                          capture_output=True, text=True, timeout=60, check=False)
     assert proc.returncode == 2 and "unknown benchmark 'warp'" in proc.stderr

@@ -19,7 +19,6 @@ from common.config import ConfigError, add_config_args, config_from_args
 from common.log import setup_logging
 
 
-
 def _usage_errors() -> tuple[type[Exception], ...]:
     """What a bad scene, config, mode or an empty stage raises: reported, exit code 2."""
     from common.scene import SceneError

@@ -14,17 +14,23 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
 from common.config import Config
 from common.scene import Scene, load_scene
-from services.camera.sim import SimulatedCamera, noise_config
 from services.camera.noise import NoiseModel
-from services.evaluation.score import (AxisErrors, CameraModel, SurfaceScorer,
-                                        start_camera_transform, stats)
+from services.camera.sim import SimulatedCamera, noise_config
+from services.evaluation.score import (
+    AxisErrors,
+    CameraModel,
+    SurfaceScorer,
+    start_camera_transform,
+    stats,
+)
 from services.motion.collision import CollisionChecker, obstacles_from_scene
 from services.motion.ik import IkSettings, IkSolver
 from services.motion.plan import plan_path

@@ -13,7 +13,8 @@ frames per capture, five runs each. Per run the thesis' columns:
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
