@@ -66,6 +66,18 @@ def _rays(K_bytes: bytes, shape: tuple[int, int]) -> np.ndarray:
     return rays
 
 
+def rigid_transform(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """`T` applied to (N, 3) float32 points, elementwise: a BLAS matmul would start OpenBLAS
+    worker threads that spin against the service's other threads (measured 5x slower on
+    two cores)."""
+    R, t = T[:3, :3].astype(np.float32), T[:3, 3].astype(np.float32)
+    cols = [np.ascontiguousarray(points[:, k]) for k in range(3)]
+    out = np.empty_like(points)
+    for i in range(3):
+        out[:, i] = cols[0] * R[i, 0] + cols[1] * R[i, 1] + cols[2] * R[i, 2] + t[i]
+    return out
+
+
 def depth_to_points(depth: np.ndarray, K: np.ndarray, depth_scale: float,
                     T_world_camera: np.ndarray, depth_trunc: float,
                     flying_jump_m: float | None = None,
@@ -92,9 +104,7 @@ def depth_to_points(depth: np.ndarray, K: np.ndarray, depth_scale: float,
     zv = z.ravel()[idx]
     cam = _rays(K.tobytes(), depth.shape)[idx]
     cam *= zv[:, None]
-    R = T_world_camera[:3, :3].astype(np.float32)
-    t = T_world_camera[:3, 3].astype(np.float32)
-    points = cam @ R.T + t
+    points = rigid_transform(T_world_camera, cam)
     colors = (color.reshape(-1, 3)[idx] if color is not None
               else np.zeros((len(zv), 3), dtype=np.uint8))
     return FrameCloud(points=points, colors=colors, valid_pixels=n_valid, flying_pixels=n_flying)
