@@ -14,18 +14,21 @@ import numpy as np
 from common import messages as m
 from common.bus import Bus
 from common.config import Config
-from common.robot import joint_limits
+from common.geometry import matrix_to_pose7
+from common.robot import CAMERA_FRAME, joint_limits
 from common.service import service_main
 from services.motion.collision import CollisionChecker, load_scene_obstacles
 from services.motion.executor import ArmBackend, ArmBusy, SimulatedArm
 from services.motion.ik import IkSettings, IkSolver
 from services.motion.plan import Planned, plan_path, unreachable_summary
-from services.motion.trajectory import Limits, build_trajectory, move_trajectory
+from services.motion.trajectory import Limits, build_trajectory
 
 log = logging.getLogger("motion")
 
 IDLE_HZ = 10.0
 PLANS_KEPT = 32
+RETREAT_M = 0.15  # back-off along the optical axis when a direct move would collide
+RETREAT_UP_M = 0.10
 
 
 class MotionService:
@@ -165,26 +168,57 @@ class MotionService:
             self._result(cmd, "failed", f"q[{j}] = {goal[j]:.4f} rad is outside the limits "
                          f"[{lim.lower[j]:.4f}, {lim.upper[j]:.4f}]")
             return None
+        waypoints = goal[None]
         if self.collision is not None:
-            reason = self.collision.reason(goal) or self.collision.segment_reason(
-                self.arm.state().q, goal)
+            reason = self.collision.reason(goal)
+            if not reason:
+                waypoints, reason = self.route(self.arm.state().q, goal)
             if reason:
                 self._result(cmd, "failed", f"move to the goal collides: {reason}")
                 return None
-        return ("move", goal[None], np.array([-1]), 1, "")
+        return ("move", waypoints, np.full(len(waypoints), -1), 1, "")
+
+    def _retreat(self, q: np.ndarray) -> np.ndarray | None:
+        """The arm backed off along the camera's optical axis and up, by IK from `q`."""
+        T = self.solver.model.fk(q, CAMERA_FRAME)
+        T_back = T.copy()
+        T_back[:3, 3] -= T[:3, 2] * RETREAT_M
+        T_back[2, 3] += RETREAT_UP_M
+        result = self.solver.solve_path(matrix_to_pose7(T_back)[None], "camera", q, True)
+        return result.q[0] if result.reachable[0] else None
+
+    def route(self, q_from: np.ndarray, q_to: np.ndarray) -> tuple[np.ndarray, str]:
+        """Collision-free waypoints from q_from to q_to (ending at q_to): the direct move,
+        else via a retreat from the start, the goal, or both; or the direct move's reason."""
+        reason = self.collision.segment_reason(q_from, q_to)
+        if not reason:
+            return q_to[None], ""
+        back_from, back_to = self._retreat(q_from), self._retreat(q_to)
+        for via in ([back_from], [back_to], [back_from, back_to]):
+            if any(v is None for v in via):
+                continue
+            chain = [q_from, *via, q_to]
+            if not any(self.collision.segment_reason(a, b) for a, b in zip(chain, chain[1:])):
+                log.info("direct move collides (%s); going via %d retreat pose(s)", reason,
+                         len(via))
+                return np.array([*via, q_to]), ""
+        return np.empty((0, 7)), reason
 
     def _run(self, cmd: m.MotionCommand, kind: str, goals: np.ndarray, ids: np.ndarray,
              total: int, note: str) -> None:
         try:
             q_now = self.arm.state().q
             if kind == "move":
-                trajectory = move_trajectory(q_now, goals[0], self.limits)
-            elif self.collision is not None and (
-                    reason := self.collision.segment_reason(q_now, goals[0])):
-                self._result(cmd, "failed", f"approach to the first target collides: {reason}",
-                             total=total)
-                return
+                trajectory = build_trajectory(q_now, goals, self.limits, 0.0, ids)
             else:  # re-timed from where the arm is now, through the plan's solutions
+                if self.collision is not None:
+                    approach, reason = self.route(q_now, goals[0])
+                    if reason:
+                        self._result(cmd, "failed", "approach to the first target collides: "
+                                     f"{reason}", total=total)
+                        return
+                    goals = np.vstack([approach[:-1], goals])
+                    ids = np.concatenate([np.full(len(approach) - 1, -1), ids])
                 trajectory = build_trajectory(q_now, goals, self.limits,
                                               self.config.pipeline.tgt_motion_delay, ids)
             log.info("%s %s: %d waypoints, %.1f s", cmd.command, cmd.request_id, len(goals),
