@@ -188,10 +188,13 @@ def plan_targets(points: np.ndarray, normals: np.ndarray, profile_ids: np.ndarra
     """Algorithm 2 over all profiles: filters, order, reverse, standoff, mount, coord_skip.
 
     Points of a profile are taken in their given order; profiles in ascending id (the
-    sweep order). Per profile: anomaly vote, `tgt_final_trim`, targets closer than
-    2 x spacing. Then the profiles are ordered (serpentine or profile by profile), the
-    whole path reversed if `tgt_reverse`, and every (coord_skip + 1)-th target of each
-    profile kept. Returns an empty `Targets` if the filters leave nothing.
+    sweep order). Per profile: anomaly vote, `tgt_final_trim`, every (coord_skip + 1)-th
+    point kept, and points closer than 2 x spacing to the previous kept one dropped. Then
+    the profiles are ordered (serpentine or profile by profile) and the whole path
+    reversed if `tgt_reverse`. The close filter runs after coord_skip:
+    on profiles resampled at `spacing` it would otherwise drop every other point before
+    the skip, giving a third of the thesis' target counts (its tables 5.1-5.3: 25-28
+    profile points give 8-11 targets). Returns an empty `Targets` if nothing is left.
     """
     t0 = time.perf_counter()
     unit = check_profile_input(points, normals, profile_ids)
@@ -209,6 +212,9 @@ def plan_targets(points: np.ndarray, normals: np.ndarray, profile_ids: np.ndarra
         idx = idx[filters.filter_final_trim(points[idx], params.tgt_final_trim)]
         counts["removed_trim"] += n - len(idx)
         n = len(idx)
+        idx = idx[filters.skip_coords(len(idx), params.coord_skip)]
+        counts["removed_skip"] += n - len(idx)
+        n = len(idx)
         idx = idx[filters.filter_close(points[idx], 2.0 * params.spacing)]
         counts["removed_close"] += n - len(idx)
         kept.append(idx)
@@ -218,9 +224,7 @@ def plan_targets(points: np.ndarray, normals: np.ndarray, profile_ids: np.ndarra
         kept = [idx for idx in kept if len(idx)]
     if params.tgt_reverse:
         kept = [idx[::-1] for idx in kept[::-1]]
-    skipped = [idx[filters.skip_coords(len(idx), params.coord_skip)] for idx in kept]
-    counts["removed_skip"] = sum(map(len, kept)) - sum(map(len, skipped))
-    order = np.concatenate(skipped) if skipped else np.zeros(0, dtype=int)
+    order = np.concatenate(kept) if kept else np.zeros(0, dtype=int)
     counts["targets"] = len(order)
     if len(order) == 0:
         out = Targets.empty()
