@@ -139,10 +139,18 @@ class TlsConfig:
 
 
 @dataclass
+class AuthConfig:
+    user: str = param("", doc="user name this service authenticates with (empty: none)")
+    password: str = param("")
+    dictionary_file: str = param("", doc="user:password lines accepted from others")
+
+
+@dataclass
 class AccessControlConfig:
-    enabled: bool = param(False)
-    allowed_interfaces: list[str] = param([], doc="interfaces whose peers may publish commands")
-    allowed_subjects: list[str] = param([], doc="cert common names allowed to publish commands")
+    enabled: bool = param(False, doc="deny commands except from the subjects below")
+    allowed_usernames: list[str] = param([], doc="authenticated users that may send commands")
+    allowed_interfaces: list[str] = param([], doc="network interfaces whose peers may")
+    allowed_cert_common_names: list[str] = param([], doc="TLS certificate names that may")
 
 
 @dataclass
@@ -154,6 +162,7 @@ class BusConfig:
     router_listen: list[str] = param(["tcp/127.0.0.1:7447"], doc="where the bus router listens")
     multicast_scouting: bool = param(False)
     tls: TlsConfig = field(default_factory=TlsConfig)
+    auth: AuthConfig = field(default_factory=AuthConfig)
     access_control: AccessControlConfig = field(default_factory=AccessControlConfig)
 
 
