@@ -291,7 +291,7 @@ def test_replaying_the_recording_gives_the_live_profiles(make_bus, router):
         assert again.request_id == REQUEST_ID and again.axes == live.axes
         assert again.slice_indices == live.slice_indices
         assert np.allclose(again.points, live.points, atol=1e-9)
-        assert np.allclose(again.normals, live.normals, atol=1e-9)
+        assert np.allclose(again.normals, live.normals, atol=1e-9), np.abs(again.normals - live.normals).max()
     assert not seen.items["error"]
 
 
