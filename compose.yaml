@@ -64,7 +64,7 @@ services:
 
   viewer:
     <<: *service
-    command: ["python", "-m", "services.viewer", "--headless"]
+    command: ["python", "-m", "services.viewer", "--connect"]  # to a running Rerun viewer
     depends_on:
       router: { condition: service_started }
     profiles: ["viewer"]        # started on request: surfpath up --viewer

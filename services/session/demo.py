@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import socket
 import subprocess
 import sys
@@ -27,6 +28,19 @@ def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def _open_viewer(log) -> subprocess.Popen:
+    """A Rerun viewer for the viewer service to connect to: native on a desktop, else the
+    web viewer bound to 127.0.0.1."""
+    rerun = str(Path(sys.executable).with_name("rerun"))
+    if os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"):
+        cmd = [rerun]
+    else:
+        cmd = [rerun, "--serve-web", "--bind", "127.0.0.1"]
+        log.info("no display: web viewer at http://127.0.0.1:9090 (forward the port to look)")
+    return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -63,6 +77,7 @@ def main(argv: list[str] | None = None) -> int:
                 "SURFPATH__MOTION__SIM_SPEED": str(args.speed)})
     if args.config:
         env["SURFPATH_CONFIG"] = str(Path(args.config).resolve())
+    viewer = _open_viewer(log) if args.viewer else None
     services_log = out / "services.log"
     stack = Stack(services, env, log_file=services_log)
     log.info("starting %d services on tcp/127.0.0.1:%d (logs: %s)", len(services), port,
@@ -92,6 +107,8 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         took = stack.stop()
         log.info("services stopped in %.1f s", took)
+        if viewer is not None:
+            log.info("the Rerun viewer keeps running (pid %d)", viewer.pid)
     recordings = sorted(out.glob("*.mcap"))
     if not recordings:
         log.error("no MCAP recording in %s", out)
