@@ -12,6 +12,7 @@ x-service: &service
   environment: &environment
     SURFPATH_CONFIG: ${SURFPATH_CONFIG:-}
     PYTHONUNBUFFERED: "1"
+    OPENBLAS_NUM_THREADS: "1"   # spinning BLAS threads slowed the services' numpy 5x
   volumes:
     - ./recordings:/app/recordings
 
