@@ -41,6 +41,10 @@ def zenoh_config(bus: BusConfig, role: str = "service") -> zenoh.Config:
         mode, listen, connect = "router", bus.router_listen, []
     else:
         mode, listen, connect = bus.mode, bus.listen, bus.connect
+        if bus.access_control.enabled and mode == "peer":
+            # Peers link to each other directly, around the router that enforces the ACL.
+            raise ValueError('bus.access_control.enabled needs bus.mode = "client" '
+                             "(peers would bypass the router's access control)")
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
@@ -51,9 +55,12 @@ def zenoh_config(bus: BusConfig, role: str = "service") -> zenoh.Config:
             tls["listen_certificate"] = bus.tls.listen_certificate
             tls["listen_private_key"] = bus.tls.listen_private_key
         conf.insert_json5("transport/link/tls", json.dumps(tls))
-    if bus.auth.user or bus.auth.dictionary_file:
-        usrpwd = {k: v for k, v in (("user", bus.auth.user), ("password", bus.auth.password),
-                                    ("dictionary_file", bus.auth.dictionary_file)) if v}
+    # Services present a user and password; only the router checks them against the
+    # dictionary (a client holding it too would demand credentials from the router).
+    usrpwd = {"dictionary_file": bus.auth.dictionary_file} if role == "router" else {
+        "user": bus.auth.user, "password": bus.auth.password}
+    usrpwd = {k: v for k, v in usrpwd.items() if v}
+    if usrpwd:
         conf.insert_json5("transport/auth/usrpwd", json.dumps(usrpwd))
     if bus.access_control.enabled and role == "router":
         conf.insert_json5("access_control", json.dumps(access_control_rules(bus)))

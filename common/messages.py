@@ -237,7 +237,7 @@ def _array_from_wire(type_name: str, name: str, value: Any, binary: bool) -> np.
         raise MessageError(type_name, name, "expected an array map {dtype, shape, data}")
     try:
         dtype = np.dtype(value["dtype"]).newbyteorder("<")
-    except TypeError:
+    except (TypeError, ValueError):  # a map or list as dtype raises ValueError
         raise MessageError(type_name, name, f"unknown dtype {value['dtype']!r}") from None
     shape = value["shape"]
     if not isinstance(shape, list) or not all(
@@ -256,7 +256,10 @@ def _array_from_wire(type_name: str, name: str, value: Any, binary: bool) -> np.
         raise MessageError(
             type_name, name, f"{len(data)} bytes of data for shape {shape} ({expected} expected)"
         )
-    return np.frombuffer(data, dtype=dtype).reshape(shape).astype(dtype.newbyteorder("="))
+    try:  # object, zero-size or structured dtypes fail here, not in the length check
+        return np.frombuffer(data, dtype=dtype).reshape(shape).astype(dtype.newbyteorder("="))
+    except (ValueError, TypeError) as exc:
+        raise MessageError(type_name, name, f"dtype {value['dtype']!r}: {exc}") from None
 
 
 def _coerce(value: Any, hint: Any) -> Any:

@@ -15,6 +15,8 @@ import time
 import uuid
 from typing import Any, Callable
 
+import zenoh
+
 from common import messages as m
 from common.bus import Bus
 from common.config import ConfigError, add_config_args, config_from_args
@@ -78,6 +80,13 @@ def run_session(bus: Bus, command: str, args: dict[str, Any], timeout: float,
                 cond.notify_all()
 
     bus.track_alive()
+    lost = threading.Event()  # the session process went away, even if it is back already
+
+    def on_token(sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.DELETE:
+            lost.set()
+
+    bus.session.liveliness().declare_subscriber(bus.keys.alive("session"), on_token)
     bus.subscribe(bus.keys.session_status, m.SessionStatus, on_status, queue_size=256)
     commands = bus.publisher(bus.keys.session_command, m.SessionCommand)
     missing = bus.wait_for_services(["session"], timeout=15)
@@ -102,6 +111,8 @@ def run_session(bus: Bus, command: str, args: dict[str, Any], timeout: float,
             echo(f"[{status.step:<10}] {status.message}")
             if status.state in ("done", "failed"):
                 return status
+        if lost.is_set():
+            raise RuntimeError("the session service stopped during the session")
         now = time.monotonic()
         if now > deadline:
             raise TimeoutError(f"no session progress within {timeout:.0f} s")

@@ -195,7 +195,9 @@ class InspectionSession:
 
     def clusters(self, rid: str, chosen: list[int] | None, interactive: bool) -> list[int]:
         t0 = time.perf_counter()
-        clusters = self._await("clusters", "profiler", m.Clusters, rid, lambda: None)
+        # A restarted profiler or targets service has lost the cloud: fail fast, never re-ask.
+        clusters = self._await("clusters", "profiler", m.Clusters, rid, lambda: None,
+                               resend=False)
         self._timed("clusters", t0)
         choices = [{"id": int(i), "points": int(s),
                     "centroid": [round(float(c), 3) for c in cen],
@@ -225,7 +227,7 @@ class InspectionSession:
         self.report("profiles", f"slicing profiles ({mode})", 0.4)
         profiles = self._await("profiles", "profiler", m.Profiles, rid, lambda: self._profile.put(
             m.ProfileRequest(request_id=rid, mode=mode, cluster_ids=cluster_ids,
-                             session_id=self.request_id, iteration=iteration)))
+                             session_id=self.request_id, iteration=iteration)), resend=False)
         self._timed("profiles", t0)
         n_profiles = len(profiles.axes)
         self.summary["profiles"] = self.summary.get("profiles", 0) + n_profiles
@@ -234,7 +236,8 @@ class InspectionSession:
         self.report("profiles", f"{n_profiles} profiles, {len(profiles.points)} points", 0.5,
                     profiles=n_profiles, profile_points=len(profiles.points))
         t0 = time.perf_counter()
-        targets = self._await("targets", "targets", m.InspectionTargets, rid, lambda: None)
+        targets = self._await("targets", "targets", m.InspectionTargets, rid, lambda: None,
+                              resend=False)
         self._timed("targets", t0)
         self.summary["targets"] = len(targets.camera_poses)
         self.summary["path_length_m"] = round(targets.path_length_m, 3)
