@@ -82,7 +82,11 @@ def test_demo_command_runs_a_full_inspection(tmp_path: Path):
     for key in ("sampler/cloud", "profiler/clusters", "profiler/profiles", "targets/targets",
                 "motion/plan", "motion/result", "session/status", "robot/joint_state"):
         assert counts.get(f"surfpath/{key}", 0) > 0, (key, counts)
-    assert (out / "session.rrd").stat().st_size > 0
+    rrd = out / "session.rrd"
+    verify = subprocess.run([str(Path(sys.executable).with_name("rerun")), "rrd", "verify",
+                             str(rrd)], capture_output=True, text=True, timeout=120,
+                            env={**os.environ, "RERUN_ANALYTICS": "0"})
+    assert verify.returncode == 0, verify.stdout + verify.stderr
 
 
 def test_session_on_a_second_scene_and_recovery_from_a_killed_service(stack_factory,
