@@ -51,7 +51,8 @@ def stack_factory(tmp_path: Path):
         env.update({"SURFPATH__CAMERA__SCENE": json.dumps(scene),
                     "SURFPATH__RECORDER__DIRECTORY": json.dumps(str(tmp_path / "rec")),
                     "SURFPATH__SESSION__PATHS_DIRECTORY": json.dumps(str(tmp_path / "paths")),
-                    "SURFPATH__SESSION__STEP_TIMEOUT_S": "20"})
+                    "SURFPATH__SESSION__STEP_TIMEOUT_S": "20",
+                    "SURFPATH__MOTION__SIM_SPEED": "5"})
         env.update(extra or {})
         stack = Stack(select(load_compose(), []), env, log_file=tmp_path / "services.log")
         stack.start()
