@@ -321,7 +321,10 @@ class Bus:
         for reply in replies:
             if reply.ok is None:
                 raise BusError(f"{key}: {reply.err.payload.to_bytes().decode(errors='replace')}")
-            out.append(reply_cls.decode(reply.ok.payload.to_bytes()))
+            try:
+                out.append(reply_cls.decode(reply.ok.payload.to_bytes()))
+            except m.MessageError as exc:
+                raise BusError(f"{key}: undecodable reply: {exc}") from None
         if not out:
             raise BusError(f"{key}: no reply within {timeout:.1f} s (is the service running?)")
         return out

@@ -533,6 +533,7 @@ class Profiles(Message):
     viewpoint: np.ndarray = array("float64", 3)
     session_id: str = ""
     iteration: int = 0
+    parameters: Params = field(default_factory=dict)  # the request's overrides, passed on
     timings_ms: dict[str, float] = field(default_factory=dict)
 
     def validate(self) -> None:

@@ -18,7 +18,7 @@ import pytest
 import zenoh
 
 from common import messages as m
-from common.bus import Bus, access_control_rules, command_keys, zenoh_config
+from common.bus import Bus, BusError, access_control_rules, command_keys, zenoh_config
 from common.config import load_config
 from conftest import start_service, stop_service, wait_until
 
@@ -96,7 +96,7 @@ def test_only_the_allowed_user_can_command_the_motion_service(port: int, tmp_pat
         for i in range(3):
             cmd.put(m.MotionCommand(request_id=f"intruder-{i}", command="move_to",
                                     start_pose="down_high"))
-        with pytest.raises(Exception):  # nor may it query the IK (a command key too)
+        with pytest.raises(BusError, match="no reply"):  # nor may it query the IK (a command key)
             intruder.query(intruder.keys.ik_query, m.InspectionTargets(
                 request_id="x", camera_poses=np.zeros((0, 7)), tcp_poses=np.zeros((0, 7)),
                 surface_points=np.zeros((0, 3)), normals=np.zeros((0, 3)),

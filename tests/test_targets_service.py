@@ -83,6 +83,16 @@ def test_service_publishes_stitches_and_reports(port, make_bus):
 
         pub.put(_profiles("r6", pts, normals, ids))
         assert wait_until(lambda: any(t.request_id == "r6" for t in got), 10)
+
+        # the profile request's overrides reach Algorithm 2 (and are reported as used)
+        override = _profiles("r7", pts, normals, ids)
+        override.parameters = {"z_offset": 0.3, "coord_skip": 0, "eps": 0.1}
+        pub.put(override)
+        assert wait_until(lambda: any(t.request_id == "r7" for t in got), 10)
+        r7 = next(t for t in got if t.request_id == "r7")
+        want = plan_targets(pts, normals, ids, TargetParams(z_offset=0.3, coord_skip=0))
+        assert r7.parameters["z_offset"] == 0.3 and r7.parameters["coord_skip"] == 0
+        assert np.allclose(r7.camera_poses, want.camera_poses)
         assert proc.poll() is None
     finally:
         log = stop_service(proc)

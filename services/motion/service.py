@@ -58,6 +58,9 @@ class MotionService:
         self._plans: collections.OrderedDict[str, Planned] = collections.OrderedDict()
         self._plans_lock = threading.Lock()
         self._busy = threading.Lock()
+        # placo's model and the collision checker are used by the IK query, the command
+        # and the motion threads: one at a time.
+        self._model_lock = threading.Lock()
         self._worker: threading.Thread | None = None
         log.info("motion ready in %.0f ms at start pose %s", (time.perf_counter() - t0) * 1e3,
                  config.session.start_pose)
@@ -75,9 +78,10 @@ class MotionService:
     # -- IK query ------------------------------------------------------------------------
     def plan(self, targets: m.InspectionTargets) -> Planned:
         motion = self.config.motion
-        planned = plan_path(self.solver, targets.request_id, targets.camera_poses,
-                            self.arm.state().q, self.limits, "camera", motion.free_roll,
-                            motion.unreachable_policy, self.config.pipeline.tgt_motion_delay)
+        with self._model_lock:
+            planned = plan_path(self.solver, targets.request_id, targets.camera_poses,
+                                self.arm.state().q, self.limits, "camera", motion.free_roll,
+                                motion.unreachable_policy, self.config.pipeline.tgt_motion_delay)
         msg = planned.message
         log.info("plan %s: %d/%d targets reachable, cycle %.1f s, largest joint jump %.3f rad, "
                  "IK %.1f ms", msg.request_id, int(msg.reachable.sum()), len(msg.reachable),
@@ -170,7 +174,8 @@ class MotionService:
             return None
         waypoints = goal[None]
         if self.collision is not None:
-            reason = self.collision.reason(goal)
+            with self._model_lock:
+                reason = self.collision.reason(goal)
             if not reason:
                 waypoints, reason = self.route(self.arm.state().q, goal)
             if reason:
@@ -190,19 +195,20 @@ class MotionService:
     def route(self, q_from: np.ndarray, q_to: np.ndarray) -> tuple[np.ndarray, str]:
         """Collision-free waypoints from q_from to q_to (ending at q_to): the direct move,
         else via a retreat from the start, the goal, or both; or the direct move's reason."""
-        reason = self.collision.segment_reason(q_from, q_to)
-        if not reason:
-            return q_to[None], ""
-        back_from, back_to = self._retreat(q_from), self._retreat(q_to)
-        for via in ([back_from], [back_to], [back_from, back_to]):
-            if any(v is None for v in via):
-                continue
-            chain = [q_from, *via, q_to]
-            if not any(self.collision.segment_reason(a, b) for a, b in zip(chain, chain[1:])):
-                log.info("direct move collides (%s); going via %d retreat pose(s)", reason,
-                         len(via))
-                return np.array([*via, q_to]), ""
-        return np.empty((0, 7)), reason
+        with self._model_lock:
+            reason = self.collision.segment_reason(q_from, q_to)
+            if not reason:
+                return q_to[None], ""
+            back_from, back_to = self._retreat(q_from), self._retreat(q_to)
+            for via in ([back_from], [back_to], [back_from, back_to]):
+                if any(v is None for v in via):
+                    continue
+                chain = [q_from, *via, q_to]
+                if not any(self.collision.segment_reason(a, b) for a, b in zip(chain, chain[1:])):
+                    log.info("direct move collides (%s); going via %d retreat pose(s)", reason,
+                             len(via))
+                    return np.array([*via, q_to]), ""
+            return np.empty((0, 7)), reason
 
     def _run(self, cmd: m.MotionCommand, kind: str, goals: np.ndarray, ids: np.ndarray,
              total: int, note: str) -> None:

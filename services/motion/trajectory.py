@@ -100,10 +100,6 @@ class Trajectory:
         q, dq = self.sample(times)
         return times, q, dq
 
-    def segment_at(self, t: float) -> int:
-        return int(np.clip(np.searchsorted(self.starts, t, side="right") - 1, 0,
-                           max(len(self.starts) - 1, 0)))
-
     def targets_reached(self, t: float) -> int:
         """How many targets the arm has arrived at by time t."""
         arrivals = self.target_times

@@ -187,6 +187,8 @@ def make_profiles(points: np.ndarray, normals: np.ndarray, mode: str | ProfileMo
         wanted = [centre_index(points, axis, spacing)]
     elif parsed.kind == "multi":
         wanted = [int(i) for i in np.flatnonzero(occupied)]
+        if not wanted:
+            raise ProfileError(f"no slice across {axis} has two points")
     else:
         bad = [i for i in parsed.indices if i >= n]
         if bad:

@@ -138,7 +138,7 @@ class ProfilerService:
                         axes=[p.axis for p in found], slice_indices=[p.slice_index for p in found],
                         points=points, normals=normals, profile_ids=ids,
                         viewpoint=entry.result.viewpoint, session_id=request.session_id,
-                        iteration=request.iteration,
+                        iteration=request.iteration, parameters=request.parameters,
                         timings_ms={k: round(v, 3) for k, v in timings.items()})
 
     def _hook(self, cloud: PointCloud):

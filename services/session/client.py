@@ -101,6 +101,8 @@ def run_session(bus: Bus, command: str, args: dict[str, Any], timeout: float,
         with cond:
             cond.wait_for(lambda: len(statuses) > seen, timeout=0.5)
             new, seen = statuses[seen:], len(statuses)
+        if new:
+            deadline = time.monotonic() + timeout
         for status in new:
             if status.state == "waiting":
                 answer = prompt(status)

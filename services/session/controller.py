@@ -30,6 +30,13 @@ from common.config import Config
 log = logging.getLogger(__name__)
 
 LOST_SERVICE_S = 6.0
+INBOX_SIZE = 64  # results nobody took (other clients' sessions, replays) are forgotten
+
+
+def _trim(items: dict) -> None:
+    """Drop the oldest entries (dicts keep insertion order) beyond INBOX_SIZE."""
+    while len(items) > INBOX_SIZE:
+        del items[next(iter(items))]
 
 
 class StepFailed(RuntimeError):
@@ -62,12 +69,14 @@ class Inbox:
     def _put(self, msg: m.Message) -> None:
         with self._cond:
             self._items[(msg.TYPE, msg.request_id)] = msg
+            _trim(self._items)
             self._cond.notify_all()
 
     def _put_error(self, msg: m.ErrorReport) -> None:
         if msg.request_id:
             with self._cond:
                 self._errors[msg.request_id] = msg
+                _trim(self._errors)
                 self._cond.notify_all()
 
     def take(self, cls: type[m.Message], request_id: str) -> m.Message | None:

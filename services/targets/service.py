@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import threading
 import time
@@ -21,8 +22,8 @@ MAX_SESSIONS = 16  # accumulated auto-mode paths kept; the oldest session is for
 
 class TargetsService:
     def __init__(self, bus: Bus, config: Config):
-        self.bus = bus
-        self.params = TargetParams.from_config(config.pipeline)
+        self.bus, self.config = bus, config
+        TargetParams.from_config(config.pipeline)  # a bad parameter fails at start-up
         self._sessions: dict[str, Targets] = {}  # session_id -> accumulated auto-mode path
         self._lock = threading.Lock()
         self._pub = None
@@ -37,8 +38,9 @@ class TargetsService:
     def on_profiles(self, msg: m.Profiles) -> None:
         t0 = time.perf_counter()
         try:
-            targets = plan_targets(msg.points, msg.normals, msg.profile_ids, self.params)
-        except TargetError as exc:
+            params = self._params(msg.parameters)
+            targets = plan_targets(msg.points, msg.normals, msg.profile_ids, params)
+        except (TargetError, ValueError, TypeError) as exc:
             self.bus.report_error(self.bus.keys.profiles, f"cannot make targets: {exc}",
                                   msg.request_id)
             return
@@ -55,7 +57,7 @@ class TargetsService:
             request_id=msg.request_id, camera_poses=targets.camera_poses,
             tcp_poses=targets.tcp_poses, surface_points=targets.surface_points,
             normals=targets.normals, profile_ids=targets.profile_ids,
-            parameters={**self.params.as_dict(), **counts},
+            parameters={**params.as_dict(), **counts},
             path_length_m=targets.path_length_m, session_id=msg.session_id,
             iteration=msg.iteration,
             timings_ms={"targets": 1e3 * (t1 - t0), "stitch": 1e3 * (t2 - t1),
@@ -64,6 +66,12 @@ class TargetsService:
         log.info("%s: %d profile points -> %d new targets, %d in path (%.3f m) in %.1f ms",
                  msg.request_id, counts["profile_points"], counts["targets"], len(targets),
                  out.path_length_m, out.timings_ms["total"])
+
+    def _params(self, overrides: dict) -> TargetParams:
+        """The config's target parameters with the request's overrides of them."""
+        known = {f.name for f in dataclasses.fields(TargetParams)}
+        return TargetParams.from_config(self.config.pipeline,
+                                        **{k: v for k, v in overrides.items() if k in known})
 
     def _accumulate(self, msg: m.Profiles, targets: Targets) -> Targets:
         """Auto mode: iteration 0 starts a session's path, later ones are stitched onto it."""
