@@ -42,7 +42,7 @@ def test_strobe_and_distractor_scenes():
     assert strobe.noise == {"strobe": True}
     sheet = strobe.object_mesh()
     area = sheet.get_surface_area()
-    assert 0.14 < area < 0.17  # both faces of a 0.30 x 0.25 plate, plus its rim
+    assert 0.09 < area < 0.115  # both faces of a 0.20 x 0.25 plate, plus its rim
     distractor = load_scene("distractor")
     roles = [o.role for o in distractor.objects]
     assert roles.count("distractor") == 1
