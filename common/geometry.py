@@ -64,3 +64,33 @@ def angle_between_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     a = a / np.linalg.norm(a, axis=-1, keepdims=True)
     b = b / np.linalg.norm(b, axis=-1, keepdims=True)
     return np.degrees(np.arccos(np.clip(np.sum(a * b, axis=-1), -1.0, 1.0)))
+
+
+# Vectorised without BLAS: a matmul here would start OpenBLAS worker threads that spin
+# against the services' own threads (measured 5x slower on two cores).
+
+
+def camera_rays(K: np.ndarray, width: int, height: int) -> np.ndarray:
+    """(H*W, 3) float32 ray directions in the camera frame with z = 1 (row-major pixels)."""
+    v, u = np.mgrid[0:height, 0:width]
+    dirs = np.empty((height * width, 3), dtype=np.float32)
+    dirs[:, 0] = ((u - K[0, 2]) / K[0, 0]).ravel()
+    dirs[:, 1] = ((v - K[1, 2]) / K[1, 1]).ravel()
+    dirs[:, 2] = 1.0
+    return dirs
+
+
+def rotate(v: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """(N, 3) float32 vectors rotated by R (v @ R.T), elementwise."""
+    R = R.astype(np.float32)
+    out = v[:, 0:1] * R[:, 0]
+    out += v[:, 1:2] * R[:, 1]
+    out += v[:, 2:3] * R[:, 2]
+    return out
+
+
+def rigid_transform(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """A 4x4 transform applied to (N, 3) float32 points, elementwise."""
+    out = rotate(points, T[:3, :3])
+    out += T[:3, 3].astype(np.float32)
+    return out

@@ -19,6 +19,7 @@ import numpy as np
 import open3d as o3d
 
 from common.config import CameraConfig, ConfigError, NoiseConfig, build, to_dict
+from common.geometry import camera_rays, rotate
 from common.messages import CameraInfo, RgbdFrame
 from common.robot import CAMERA_FRAME, T_HAND_CAMERA, PandaModel, collision_meshes
 from common.scene import Scene
@@ -38,26 +39,6 @@ def intrinsics(width: int, height: int, hfov_deg: float) -> np.ndarray:
     fx = (width / 2.0) / math.tan(math.radians(hfov_deg) / 2.0)
     return np.array([[fx, 0.0, (width - 1) / 2.0], [0.0, fx, (height - 1) / 2.0],
                      [0.0, 0.0, 1.0]])
-
-
-def camera_rays(K: np.ndarray, width: int, height: int) -> np.ndarray:
-    """(H*W, 3) float32 ray directions in the camera frame with z = 1 (row-major pixels)."""
-    v, u = np.mgrid[0:height, 0:width]
-    dirs = np.empty((height * width, 3), dtype=np.float32)
-    dirs[:, 0] = ((u - K[0, 2]) / K[0, 0]).ravel()
-    dirs[:, 1] = ((v - K[1, 2]) / K[1, 1]).ravel()
-    dirs[:, 2] = 1.0
-    return dirs
-
-
-def rotate(v: np.ndarray, R: np.ndarray) -> np.ndarray:
-    """(N, 3) float32 vectors rotated by R: v @ R.T without BLAS, whose worker threads
-    spin against the ray caster's on a single core."""
-    R = R.astype(np.float32)
-    out = v[:, 0:1] * R[:, 0]
-    out += v[:, 1:2] * R[:, 1]
-    out += v[:, 2:3] * R[:, 2]
-    return out
 
 
 def noise_config(camera: CameraConfig, overrides: dict) -> NoiseConfig:

@@ -21,6 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from common.geometry import camera_rays, rigid_transform
+
 
 @dataclass
 class FrameCloud:
@@ -58,24 +60,9 @@ def flying_pixel_mask(depth_m: np.ndarray, jump_m: float) -> np.ndarray:
 def _rays(K_bytes: bytes, shape: tuple[int, int]) -> np.ndarray:
     """Per-pixel ray directions with unit z in the camera frame, (H * W, 3) float32."""
     K = np.frombuffer(K_bytes, dtype=np.float64).reshape(3, 3)
-    h, w = shape
-    v, u = np.mgrid[0:h, 0:w]
-    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones((h, w))], axis=-1)
-    rays = rays.reshape(-1, 3).astype(np.float32)
+    rays = camera_rays(K, shape[1], shape[0])
     rays.flags.writeable = False
     return rays
-
-
-def rigid_transform(T: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """`T` applied to (N, 3) float32 points, elementwise: a BLAS matmul would start OpenBLAS
-    worker threads that spin against the service's other threads (measured 5x slower on
-    two cores)."""
-    R, t = T[:3, :3].astype(np.float32), T[:3, 3].astype(np.float32)
-    cols = [np.ascontiguousarray(points[:, k]) for k in range(3)]
-    out = np.empty_like(points)
-    for i in range(3):
-        out[:, i] = cols[0] * R[i, 0] + cols[1] * R[i, 1] + cols[2] * R[i, 2] + t[i]
-    return out
 
 
 def depth_to_points(depth: np.ndarray, K: np.ndarray, depth_scale: float,
