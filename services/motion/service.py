@@ -14,21 +14,18 @@ import numpy as np
 from common import messages as m
 from common.bus import Bus
 from common.config import Config
-from common.geometry import matrix_to_pose7
-from common.robot import CAMERA_FRAME, joint_limits
+from common.robot import joint_limits
 from common.service import service_main
 from services.motion.collision import CollisionChecker, load_scene_obstacles
 from services.motion.executor import ArmBackend, ArmBusy, SimulatedArm
 from services.motion.ik import IkSettings, IkSolver
-from services.motion.plan import Planned, plan_path, unreachable_summary
+from services.motion.plan import Planned, plan_path, route, unreachable_summary
 from services.motion.trajectory import Limits, build_trajectory
 
 log = logging.getLogger("motion")
 
 IDLE_HZ = 10.0
 PLANS_KEPT = 32
-RETREAT_M = 0.15  # back-off along the optical axis when a direct move would collide
-RETREAT_UP_M = 0.10
 
 
 class MotionService:
@@ -183,32 +180,9 @@ class MotionService:
                 return None
         return ("move", waypoints, np.full(len(waypoints), -1), 1, "")
 
-    def _retreat(self, q: np.ndarray) -> np.ndarray | None:
-        """The arm backed off along the camera's optical axis and up, by IK from `q`."""
-        T = self.solver.model.fk(q, CAMERA_FRAME)
-        T_back = T.copy()
-        T_back[:3, 3] -= T[:3, 2] * RETREAT_M
-        T_back[2, 3] += RETREAT_UP_M
-        result = self.solver.solve_path(matrix_to_pose7(T_back)[None], "camera", q, True)
-        return result.q[0] if result.reachable[0] else None
-
     def route(self, q_from: np.ndarray, q_to: np.ndarray) -> tuple[np.ndarray, str]:
-        """Collision-free waypoints from q_from to q_to (ending at q_to): the direct move,
-        else via a retreat from the start, the goal, or both; or the direct move's reason."""
         with self._model_lock:
-            reason = self.collision.segment_reason(q_from, q_to)
-            if not reason:
-                return q_to[None], ""
-            back_from, back_to = self._retreat(q_from), self._retreat(q_to)
-            for via in ([back_from], [back_to], [back_from, back_to]):
-                if any(v is None for v in via):
-                    continue
-                chain = [q_from, *via, q_to]
-                if not any(self.collision.segment_reason(a, b) for a, b in zip(chain, chain[1:])):
-                    log.info("direct move collides (%s); going via %d retreat pose(s)", reason,
-                             len(via))
-                    return np.array([*via, q_to]), ""
-            return np.empty((0, 7)), reason
+            return route(self.solver, self.collision, q_from, q_to)
 
     def _run(self, cmd: m.MotionCommand, kind: str, goals: np.ndarray, ids: np.ndarray,
              total: int, note: str) -> None:
