@@ -280,3 +280,35 @@ def test_a_move_through_an_obstacle_is_never_planned() -> None:
     assert planned.trajectory.target_indices.tolist() == [0]
     aborted = plan_path(solver, "r2", path[[0, -1]], ends.q[0], limits, policy="abort")
     assert aborted.trajectory is None and len(aborted.message.trajectory) == 0
+
+
+def test_route_goes_around_an_obstacle_via_retreat_poses() -> None:
+    import open3d as o3d
+
+    from services.motion.collision import CollisionChecker, obstacles_from_meshes
+    from services.motion.ik import IkSolver
+    from services.motion.plan import route
+
+    config = load_config(env={})
+    seed = np.array(config.start_poses["down_med"].joints)
+    solver = IkSolver()
+    path = wave_sheet_path(40)
+    ends = solver.solve_path(path[[0, -1]], "camera", seed)
+    q0, q1 = ends.q
+    assert route(solver, CollisionChecker([]), q0, q1)[0].tolist() == [q1.tolist()]
+    # a small post where the hand passes half way: the direct move hits it
+    hand_mid = solver.model.fk((q0 + q1) / 2, "panda_hand")[:3, 3]
+    box = o3d.geometry.TriangleMesh.create_box(0.04, 0.04, 0.04)
+    box.translate(hand_mid - 0.02)
+    checker = CollisionChecker(obstacles_from_meshes([box], prefix="post"))
+    assert "post0" in checker.segment_reason(q0, q1)
+    waypoints, reason = route(solver, checker, q0, q1)
+    assert reason == "" and len(waypoints) > 1 and np.array_equal(waypoints[-1], q1)
+    chain = [q0, *waypoints]
+    assert not any(checker.segment_reason(a, b) for a, b in zip(chain, chain[1:]))
+    # nothing gets round a goal inside the obstacle: the reason names it
+    inside = CollisionChecker(obstacles_from_meshes(
+        [o3d.geometry.TriangleMesh.create_box(2.0, 2.0, 0.9).translate([-1.0, -1.0, 0.0])],
+        prefix="block"))
+    waypoints, reason = route(solver, inside, q0, q1)
+    assert len(waypoints) == 0 and "block0" in reason
