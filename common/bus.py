@@ -272,7 +272,13 @@ class Bus:
         self.config = config
         self.service = service
         self.keys = Keys(config.bus.prefix)
-        self.session = zenoh.open(zenoh_config(config.bus))
+        try:
+            self.session = zenoh.open(zenoh_config(config.bus))
+        except zenoh.ZError as exc:
+            bus = config.bus
+            raise BusError(f"{service}: cannot open the bus ({bus.mode}, connect "
+                           f"{', '.join(bus.connect) or '-'}; is the router running?): "
+                           f"{str(exc).split(' at /')[0]}") from None
         self._closables: list[Any] = []
         self._error_pub = Publisher(self, self.keys.error, m.ErrorReport, stream=False)
         self._token: Any = None

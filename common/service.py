@@ -9,7 +9,7 @@ import sys
 import threading
 from typing import Any, Callable, Protocol
 
-from common.bus import Bus
+from common.bus import Bus, BusError
 from common.config import Config, ConfigError, add_config_args, config_from_args
 from common.log import setup_logging
 
@@ -44,7 +44,11 @@ def service_main(name: str, factory: ServiceFactory, argv: list[str] | None = No
 
     signal.signal(signal.SIGTERM, _on_signal)
     signal.signal(signal.SIGINT, _on_signal)
-    bus = Bus(config, name)
+    try:
+        bus = Bus(config, name)
+    except BusError as exc:
+        log.error("%s", exc)
+        return 1
     try:
         try:
             service = factory(bus, config, args)

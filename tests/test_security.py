@@ -15,7 +15,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import zenoh
 
 from common import messages as m
 from common.bus import Bus, BusError, access_control_rules, command_keys, zenoh_config
@@ -117,7 +116,7 @@ def test_only_the_allowed_user_can_command_the_motion_service(port: int, tmp_pat
         assert wait_until(lambda: not np.allclose(states[-1].position, q_before), 5)
 
         # A wrong password does not even get a session.
-        with pytest.raises(zenoh.ZError):
+        with pytest.raises(BusError, match="guesser: cannot open the bus"):
             Bus(client_config(port, dictionary, "session", "guessed"), "guesser")
     finally:
         for bus in buses:
