@@ -98,6 +98,7 @@ def test_replay_rate_topics_and_loop(make_bus, tmp_path: Path) -> None:
     stats = replay(bus, path, rate=2.0, topics=[KEYS.joint_state])
     elapsed = time.monotonic() - started
     assert abs(elapsed - duration / 2) < 0.05
+    assert stats.messages == 21 and stats.passes == 1 and not stats.truncated
     assert wait_until(lambda: len(arrivals.items) == 21, 5)
     assert {key for key, _, _ in arrivals.items} == {KEYS.joint_state}
     stop = threading.Event()

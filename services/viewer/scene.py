@@ -28,7 +28,7 @@ import rerun.blueprint as rrb
 from common import messages as m
 from common.geometry import pose7_to_matrix
 from common.keys import Keys
-from common.robot import ARM_JOINTS, CAMERA_FRAME, TCP_FRAME, urdf_path
+from common.robot import CAMERA_FRAME, TCP_FRAME, urdf_path
 
 log = logging.getLogger(__name__)
 
@@ -223,17 +223,11 @@ def log_profiles(scene: Scene, key: str, msg: m.Profiles) -> bool:
     return True
 
 
-def _optical_axes(poses: np.ndarray) -> np.ndarray:
-    """The z axis (camera optical axis) of N xyz+xyzw poses, vectorised."""
-    x, y, z, w = poses[:, 3], poses[:, 4], poses[:, 5], poses[:, 6]
-    return np.column_stack([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)])
-
-
 def log_targets(scene: Scene, key: str, msg: m.InspectionTargets) -> bool:
     scene._targets[msg.request_id] = msg
     positions = msg.camera_poses[:, :3]
     scene.rec.log("world/targets/poses", rr.Arrows3D(
-        origins=positions, vectors=_optical_axes(msg.camera_poses) * TARGET_ARROW_M,
+        origins=positions, vectors=pose7_to_matrix(msg.camera_poses)[:, :3, 2] * TARGET_ARROW_M,
         colors=(250, 200, 40), radii=0.002,
         labels=[str(i) for i in range(len(positions))]))
     scene.rec.log("world/targets/path", rr.LineStrips3D([positions], colors=(250, 200, 40),
