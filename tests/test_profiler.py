@@ -180,6 +180,14 @@ def test_cluster_trim_shrinks_both_ends():
         make_profiles(pts, normals, "centre-x", SPACING, cluster_trim=0.3)
 
 
+def test_multi_mode_with_no_slice_of_two_points_is_a_profile_error():
+    # two points a slice apart across x: every slice holds one point, none makes a profile
+    pts = np.array([[0.0, 0.0, 0.1], [3 * SPACING, 0.0, 0.1]])
+    normals = np.tile([0.0, 0.0, 1.0], (2, 1))
+    with pytest.raises(ProfileError, match="no slice across x has two points"):
+        make_profiles(pts, normals, "multi-x", SPACING)
+
+
 def test_a_curved_section_is_followed_around_not_sorted():
     pts = stages.voxel_downsample(cylinder_cap(full=True), SPACING).points
     normals = stages.estimate_normals(pts, np.array([0.4, 0.0, 0.2]), 0.06, 30)

@@ -55,7 +55,8 @@ def voxel_downsample(points: np.ndarray, spacing: float,
     # Row-wise (3, N) layout: reductions along contiguous rows are several times faster.
     rows = np.ascontiguousarray(points.T)
     cells = np.floor(rows / spacing).astype(np.int64)
-    cells -= cells.min(axis=1, keepdims=True)
+    lowest = cells.min(axis=1, keepdims=True)
+    cells -= lowest
     dims = cells.max(axis=1) + 1
     flat = (cells[0] * dims[1] + cells[1]) * dims[2] + cells[2]
     size = int(dims.prod())
@@ -67,8 +68,17 @@ def voxel_downsample(points: np.ndarray, spacing: float,
         lookup[occupied] = np.arange(len(occupied))
         inverse, counts = lookup[flat], counts[occupied]
     else:
-        _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
+        occupied, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
     out = _sum_rows(inverse, rows, len(counts)) / counts[:, None]
+    # Rounding can push the mean of points lying on a voxel face just across it, which a
+    # second pass would then put into the neighbour: such a coordinate takes a member's.
+    voxel_cells = np.stack([occupied // (dims[1] * dims[2]), occupied // dims[2] % dims[1],
+                            occupied % dims[2]], axis=1) + lowest.T
+    drifted = np.floor(out / spacing).astype(np.int64) != voxel_cells
+    if drifted.any():
+        member = np.empty(len(counts), dtype=np.int64)
+        member[inverse] = np.arange(len(points))
+        out[drifted] = points[member][drifted]
     out_normals = None
     if normals is not None:
         out_normals = _sum_rows(inverse, np.ascontiguousarray(np.asarray(normals, float).T),
