@@ -284,6 +284,7 @@ class Bus:
         self._token: Any = None
         self.errors_reported = 0
         self._alive: set[str] | None = None
+        self._alive_changes: dict[str, int] = {}
         self._alive_lock = threading.Lock()
         self._alive_sub: Any = None
 
@@ -362,6 +363,7 @@ class Bus:
         def on_token(sample: zenoh.Sample) -> None:
             name = str(sample.key_expr).rsplit("/", 1)[-1]
             with self._alive_lock:
+                self._alive_changes[name] = self._alive_changes.get(name, 0) + 1
                 if sample.kind == zenoh.SampleKind.DELETE:
                     self._alive.discard(name)
                 else:
@@ -369,6 +371,14 @@ class Bus:
 
         self._alive_sub = self.session.liveliness().declare_subscriber(
             self.keys.alive("*"), on_token, history=True)
+
+    def alive_changes(self, service: str) -> int:
+        """How often `service`'s token came or went: a change between two looks at
+        `alive_services` is a restart even when both looks saw it alive."""
+        if self._alive is None:
+            raise BusError(f"{self.service}: alive_changes needs track_alive() first")
+        with self._alive_lock:
+            return self._alive_changes.get(service, 0)
 
     def alive_services(self, timeout: float = 1.0) -> set[str]:
         if self._alive is not None:

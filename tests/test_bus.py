@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from common import messages as m
-from common.bus import BusError
+from common.bus import Bus, BusError
 from conftest import wait_until
 
 
@@ -109,6 +109,25 @@ def test_liveliness_lists_services(make_bus):
     make_bus("motion")
     assert not a.wait_for_services({"camera", "motion", "router"}, timeout=5)
     assert a.wait_for_services({"nonexistent"}, timeout=0.3) == {"nonexistent"}
+
+
+def test_a_restart_between_two_looks_is_counted(make_bus, router):
+    watcher = make_bus("session")
+    with pytest.raises(BusError, match="track_alive"):
+        watcher.alive_changes("motion")
+    watcher.track_alive()
+    first = Bus(router, "motion")
+    first.announce()
+    assert wait_until(lambda: "motion" in watcher.alive_services(), 5)
+    before = watcher.alive_changes("motion")
+    first.close()
+    second = Bus(router, "motion")  # back before anyone looked again
+    second.announce()
+    try:
+        assert wait_until(lambda: watcher.alive_changes("motion") >= before + 2, 5)
+        assert "motion" in watcher.alive_services()
+    finally:
+        second.close()
 
 
 def test_slow_stream_subscriber_drops_oldest_and_counts(make_bus):

@@ -123,6 +123,7 @@ class InspectionSession:
                timeout: float | None = None, progress: float = 0.0) -> Any:
         """Send, then wait for the result; re-send once the service is back after a loss
         (only for steps that are safe to repeat: never a motion)."""
+        changes = self.bus.alive_changes(service)
         send()
         timeout = timeout or self.config.session.step_timeout_s
         started = time.monotonic()
@@ -146,10 +147,13 @@ class InspectionSession:
             if now >= next_check:
                 next_check = now + 0.5
                 alive = service in self.bus.alive_services()
+                # A restart quicker than one look comes and goes unseen but for the count.
+                seen, changes = changes, self.bus.alive_changes(service)
+                restarted = alive and changes != seen
                 if not alive and lost_since is None:
                     lost_since = now
                     log.warning("[%s] %s is not alive; waiting for it to come back", step, service)
-                elif alive and lost_since is not None:
+                elif alive and (lost_since is not None or restarted):
                     if not resend:
                         raise StepFailed(step, service, f"service {service} restarted during "
                                          f"the step; not repeating it")
