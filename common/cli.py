@@ -5,8 +5,48 @@ Subcommands are imported only when run, so `surfpath status` does not load open3
 
 from __future__ import annotations
 
+import functools
 import importlib
 import sys
+from pathlib import Path
+from typing import Callable, Iterable
+
+
+class UsageError(Exception):
+    """Bad input to a command: printed as `<prog>: <message>`, exit code 2."""
+
+
+def command(prog: str, errors: Iterable[type[BaseException]] = ()) -> Callable:
+    """Wrap a command's main(argv) so that a UsageError, a ConfigError or one of `errors`
+    becomes one line naming what is wrong and exit code 2, never a traceback."""
+    from common.config import ConfigError
+
+    caught = (UsageError, ConfigError, *errors)
+
+    def wrap(main: Callable[[list[str] | None], int]) -> Callable[[list[str] | None], int]:
+        @functools.wraps(main)
+        def run(argv: list[str] | None = None) -> int:
+            try:
+                return main(argv)
+            except caught as exc:
+                what = "configuration error: " if isinstance(exc, ConfigError) else ""
+                print(f"{prog}: {what}{exc}", file=sys.stderr)
+                return 2
+        return run
+    return wrap
+
+
+def existing_file(path: Path) -> Path:
+    if not path.is_file():
+        raise UsageError(f"{path} does not exist")
+    return path
+
+
+def known_start_pose(start_poses: Iterable[str], name: str) -> str:
+    known = sorted(start_poses)
+    if name not in known:
+        raise UsageError(f"unknown start pose {name!r} (known: {', '.join(known)})")
+    return name
 
 # name -> (module:function taking argv and returning an exit code, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -42,21 +82,18 @@ def run_service(argv: list[str]) -> int:
     return _load(f"services.{argv[0]}.service:main")(argv[1:])
 
 
-def config_main(argv: list[str]) -> int:
+@command("surfpath config")
+def config_main(argv: list[str] | None) -> int:
     import argparse
     import json
 
-    from common.config import ConfigError, add_config_args, config_from_args, to_dict
+    from common.config import add_config_args, config_from_args, to_dict
 
     parser = argparse.ArgumentParser(prog="surfpath config")
     parser.add_argument("action", choices=("show", "check"))
     add_config_args(parser)
     args = parser.parse_args(argv)
-    try:
-        config = config_from_args(args)
-    except ConfigError as exc:
-        print(f"configuration error: {exc}", file=sys.stderr)
-        return 2
+    config = config_from_args(args)
     if args.action == "show":
         print(json.dumps(to_dict(config), indent=2))
     else:

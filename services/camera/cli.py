@@ -18,8 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
-from common.config import ConfigError, add_config_args, config_from_args
+from common.cli import command, known_start_pose
+from common.config import add_config_args, config_from_args
 from common.messages import RgbdFrame
+from common.scene import SceneError, load_scene, scene_names
 
 
 def write_frame(frame: RgbdFrame, out: Path, index: int) -> list[Path]:
@@ -39,6 +41,7 @@ def write_frame(frame: RgbdFrame, out: Path, index: int) -> list[Path]:
     return [depth, color, meta]
 
 
+@command("surfpath camera render", (SceneError,))
 def render_main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="surfpath camera render",
                                      description="render frames of a scene to PNG + JSON")
@@ -51,24 +54,11 @@ def render_main(argv: list[str]) -> int:
     args = parser.parse_args(argv)
     if args.frames < 1:
         parser.error("--frames must be at least 1")
-    try:
-        config = config_from_args(args)
-    except ConfigError as exc:
-        print(f"surfpath camera render: configuration error: {exc}", file=sys.stderr)
-        return 2
-    from common.scene import SceneError, load_scene
+    config = config_from_args(args)
     from services.camera.sim import SimulatedCamera
 
-    try:
-        scene = load_scene(args.scene or config.camera.scene)
-    except SceneError as exc:
-        print(f"surfpath camera render: {exc}", file=sys.stderr)
-        return 2
-    pose = args.start_pose or scene.start_pose
-    if pose not in config.start_poses:
-        print(f"surfpath camera render: unknown start pose {pose!r} "
-              f"(known: {', '.join(sorted(config.start_poses))})", file=sys.stderr)
-        return 2
+    scene = load_scene(args.scene or config.camera.scene)
+    pose = known_start_pose(config.start_poses, args.start_pose or scene.start_pose)
     config.camera.noise.enabled = args.noise == "on"
     camera = SimulatedCamera(scene, config.camera)
     q = np.array(config.start_poses[pose].joints)
@@ -86,7 +76,6 @@ def list_main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="surfpath camera list",
                                      description="list shipped scenes and RealSense devices")
     parser.parse_args(argv)
-    from common.scene import scene_names
     from services.camera.realsense import RealSenseError, list_devices
 
     print("shipped scenes: " + ", ".join(scene_names()))

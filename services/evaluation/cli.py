@@ -15,19 +15,18 @@ import time
 from pathlib import Path
 from typing import Any
 
-from common.config import ConfigError, add_config_args, config_from_args
+from common.cli import command
+from common.config import add_config_args, config_from_args
 from common.log import setup_logging
+from common.scene import SceneError
+from services.evaluation.pipeline import EvaluationError, evaluate
+from services.evaluation.thesis import format_table, run_table
+from services.profiler.profiles import ProfileError
+from services.sampler.pipeline import PerceptionError
+from services.targets.generate import TargetError
 
-
-def _usage_errors() -> tuple[type[Exception], ...]:
-    """What a bad scene, config, mode or an empty stage raises: reported, exit code 2."""
-    from common.scene import SceneError
-    from services.evaluation.pipeline import EvaluationError
-    from services.profiler.profiles import ProfileError
-    from services.sampler.pipeline import PerceptionError
-    from services.targets.generate import TargetError
-
-    return (ConfigError, SceneError, EvaluationError, ProfileError, PerceptionError, TargetError)
+# What a bad scene, mode or an empty stage raises: reported in a line, exit code 2.
+USAGE_ERRORS = (SceneError, EvaluationError, ProfileError, PerceptionError, TargetError)
 
 
 def _write_json(path: str | None, data: dict[str, Any]) -> None:
@@ -58,6 +57,7 @@ def _print_summary(result: dict[str, Any]) -> None:
     print("median ms: " + ", ".join(f"{k} {v:.0f}" for k, v in t.items()))
 
 
+@command("surfpath eval", USAGE_ERRORS)
 def eval_main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="surfpath eval", description=__doc__.splitlines()[0])
     parser.add_argument("--scene", required=True, help="scene file, or a shipped scene name")
@@ -70,22 +70,17 @@ def eval_main(argv: list[str]) -> int:
     add_config_args(parser)
     args = parser.parse_args(argv)
     setup_logging("eval")
-    from services.evaluation.pipeline import evaluate
-
     t0 = time.perf_counter()
-    try:
-        config = config_from_args(args)
-        result, _ = evaluate(args.scene, config, args.mode, args.samples, args.runs, args.seed,
-                             progress=lambda line: print(line, flush=True))
-    except _usage_errors() as exc:
-        print(f"surfpath eval: {exc}", file=sys.stderr)
-        return 2
+    config = config_from_args(args)
+    result, _ = evaluate(args.scene, config, args.mode, args.samples, args.runs, args.seed,
+                         progress=lambda line: print(line, flush=True))
     _print_summary(result)
     print(f"evaluated {args.runs} run(s) in {time.perf_counter() - t0:.1f} s")
     _write_json(args.json, result)
     return 0
 
 
+@command("surfpath eval thesis-table", USAGE_ERRORS)
 def thesis_main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="surfpath eval thesis-table",
                                      description="the thesis' sampling experiment, s = 1, 5, 10")
@@ -96,16 +91,10 @@ def thesis_main(argv: list[str]) -> int:
     add_config_args(parser)
     args = parser.parse_args(argv)
     setup_logging("eval")
-    from services.evaluation.thesis import format_table, run_table
-
     t0 = time.perf_counter()
-    try:
-        config = config_from_args(args)
-        table = run_table(config, args.runs, args.seed, args.mode,
-                          progress=lambda line: print(line, flush=True))
-    except _usage_errors() as exc:
-        print(f"surfpath eval thesis-table: {exc}", file=sys.stderr)
-        return 2
+    config = config_from_args(args)
+    table = run_table(config, args.runs, args.seed, args.mode,
+                      progress=lambda line: print(line, flush=True))
     print(format_table(table))
     print(f"thesis table: {3 * args.runs} runs in {time.perf_counter() - t0:.1f} s")
     _write_json(args.json, table)

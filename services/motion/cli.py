@@ -4,14 +4,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from common.config import ConfigError, add_config_args, config_from_args
+from common.cli import command, known_start_pose
+from common.config import add_config_args, config_from_args
 from common.log import setup_logging
+from common.scene import SceneError
+from services.motion.collision import CollisionChecker, load_scene_obstacles
+from services.motion.ik import IkError, IkSettings, IkSolver
 
 
 class PoseFileError(ValueError):
@@ -48,6 +51,7 @@ def load_poses(path: Path) -> np.ndarray:
     return arr
 
 
+@command("surfpath ik", (PoseFileError, SceneError, IkError))
 def ik_main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(
         prog="surfpath ik", description="Inverse kinematics of world-frame poses on the Panda.")
@@ -65,36 +69,16 @@ def ik_main(argv: list[str]) -> int:
     add_config_args(parser)
     args = parser.parse_args(argv)
     log = setup_logging("ik")
-    try:
-        config = config_from_args(args)
-        poses = load_poses(args.poses)
-    except (ConfigError, PoseFileError) as exc:
-        print(f"surfpath ik: {exc}", file=sys.stderr)
-        return 2
-    seed_name = args.seed or config.session.start_pose
-    if seed_name not in config.start_poses:
-        print(f"surfpath ik: unknown start pose {seed_name!r} "
-              f"(known: {', '.join(sorted(config.start_poses))})", file=sys.stderr)
-        return 2
-    from services.motion.collision import CollisionChecker, load_scene_obstacles
-    from services.motion.ik import IkError, IkSettings, IkSolver
-
+    config = config_from_args(args)
+    poses = load_poses(args.poses)
+    seed_name = known_start_pose(config.start_poses, args.seed or config.session.start_pose)
     checker = None
     if not args.no_collisions:
-        try:
-            obstacles = load_scene_obstacles(args.scene) if args.scene else []
-        except ValueError as exc:
-            print(f"surfpath ik: {exc}", file=sys.stderr)
-            return 2
-        checker = CollisionChecker(obstacles)
+        checker = CollisionChecker(load_scene_obstacles(args.scene) if args.scene else [])
     solver = IkSolver(IkSettings.from_config(config.motion), collision=checker)
     t0 = time.perf_counter()
-    try:
-        result = solver.solve_path(poses, args.frame, config.start_poses[seed_name].joints,
-                                   args.free_roll)
-    except IkError as exc:
-        print(f"surfpath ik: {exc}", file=sys.stderr)
-        return 2
+    result = solver.solve_path(poses, args.frame, config.start_poses[seed_name].joints,
+                               args.free_roll)
     totals = result.totals()
     totals["wall_time_s"] = time.perf_counter() - t0
     totals["seed"] = seed_name

@@ -10,13 +10,13 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import sys
 import time
 from pathlib import Path
 
 from mcap.writer import CompressionType, Writer
 
 from common import messages as m
+from common.cli import command, existing_file
 from common.keys import Keys
 from common.log import setup_logging
 from services.recorder.replay import RecordingReader, decode_recorded
@@ -68,6 +68,7 @@ def export_json(source: str | Path, out: str | Path, keys: Keys | None = None) -
     return counts
 
 
+@command("surfpath export", errors=(ValueError, OSError))
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="surfpath export", description=__doc__)
     parser.add_argument("file", type=Path, help="MCAP recording (msgpack channels)")
@@ -76,14 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--prefix", default="surfpath", help="key prefix of the recording")
     args = parser.parse_args(argv)
     setup_logging("export")
-    if not args.file.is_file():
-        print(f"surfpath export: {args.file} does not exist", file=sys.stderr)
-        return 2
-    try:
-        counts = export_json(args.file, args.json, Keys(args.prefix))
-    except (ValueError, OSError) as exc:
-        print(f"surfpath export: {exc}", file=sys.stderr)
-        return 2
+    counts = export_json(existing_file(args.file), args.json, Keys(args.prefix))
     print(f"exported {counts['messages']} messages to {args.json}"
           + (f", {counts['rejected']} rejected" if counts["rejected"] else "")
           + (" (source truncated)" if counts["truncated"] else ""))

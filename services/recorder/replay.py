@@ -11,7 +11,6 @@ import argparse
 import logging
 import signal
 import struct
-import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -26,7 +25,8 @@ from mcap.stream_reader import StreamReader
 
 from common import messages as m
 from common.bus import Bus, Publisher
-from common.config import ConfigError, add_config_args, config_from_args
+from common.cli import UsageError, command, existing_file
+from common.config import add_config_args, config_from_args
 from common.keys import Keys
 from common.log import setup_logging
 
@@ -195,6 +195,7 @@ def _sleep_until(due: float, stop: threading.Event) -> None:
         time.sleep(0)  # yields the GIL to the session's threads while spinning
 
 
+@command("surfpath replay")
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="surfpath replay", description=__doc__)
     parser.add_argument("file", type=Path, help="MCAP recording")
@@ -210,16 +211,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     setup_logging("replay")
     if args.rate <= 0:
-        print(f"surfpath replay: --rate must be positive, got {args.rate}", file=sys.stderr)
-        return 2
-    if not args.file.is_file():
-        print(f"surfpath replay: {args.file} does not exist", file=sys.stderr)
-        return 2
-    try:
-        config = config_from_args(args)
-    except ConfigError as exc:
-        print(f"surfpath replay: configuration error: {exc}", file=sys.stderr)
-        return 2
+        raise UsageError(f"--rate must be positive, got {args.rate}")
+    existing_file(args.file)
+    config = config_from_args(args)
     prefix = config.bus.prefix
     topics = None
     if args.topics:

@@ -4,24 +4,21 @@ from __future__ import annotations
 
 import argparse
 import signal
-import sys
 import threading
 
 from common.bus import run_router
-from common.config import ConfigError, add_config_args, config_from_args
+from common.cli import command
+from common.config import add_config_args, config_from_args
 from common.log import setup_logging
 
 
+@command("surfpath router")
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="surfpath run router", description=__doc__)
     add_config_args(parser)
     args = parser.parse_args(argv)
     setup_logging("router")
-    try:
-        config = config_from_args(args)
-    except ConfigError as exc:
-        print(f"surfpath router: configuration error: {exc}", file=sys.stderr)
-        return 2
+    config = config_from_args(args)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())

@@ -19,7 +19,8 @@ import zenoh
 
 from common import messages as m
 from common.bus import Bus
-from common.config import ConfigError, add_config_args, config_from_args
+from common.cli import UsageError, command
+from common.config import add_config_args, config_from_args
 from common.log import setup_logging
 
 
@@ -44,7 +45,7 @@ def session_args(args: argparse.Namespace) -> dict[str, Any]:
         try:
             out["cluster_ids"] = [int(x) for x in args.clusters.split(",")]
         except ValueError:
-            raise ValueError(f"--clusters {args.clusters!r} is not a list of ids like 0,2") from None
+            raise UsageError(f"--clusters {args.clusters!r} is not a list of ids like 0,2") from None
     if args.auto:
         out["iterations"] = args.auto
     return out
@@ -143,6 +144,7 @@ def print_summary(summary: dict[str, Any], echo: Callable[[str], None] = print) 
         echo(f"  {'time ' + stage + ' (ms)':<26} {ms}")
 
 
+@command("surfpath inspect")
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="surfpath inspect", description=__doc__.splitlines()[0])
     add_config_args(parser)
@@ -154,12 +156,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--timeout", type=float, default=120.0, help="seconds without progress")
     args = parser.parse_args(argv)
     setup_logging("inspect", "WARNING")
-    try:
-        config = config_from_args(args)
-        payload = session_args(args)
-    except (ConfigError, ValueError) as exc:
-        print(f"surfpath inspect: {exc}", file=sys.stderr)
-        return 2
+    config = config_from_args(args)
+    payload = session_args(args)
     command = "inspect"
     if args.replay:
         command = "replay"

@@ -18,7 +18,8 @@ import time
 from pathlib import Path
 
 from common.bus import Bus
-from common.config import ConfigError, add_config_args, config_from_args
+from common.cli import command
+from common.config import add_config_args, config_from_args
 from common.log import setup_logging
 from services.session.client import print_summary, run_session
 from services.session.up import ROOT, ComposeError, Stack, bus_env_for, load_compose, select
@@ -43,6 +44,7 @@ def _open_viewer(log) -> subprocess.Popen:
                             start_new_session=True)
 
 
+@command("surfpath demo", (ComposeError,))
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="surfpath demo", description=__doc__.splitlines()[0])
     add_config_args(parser)
@@ -64,12 +66,8 @@ def main(argv: list[str] | None = None) -> int:
     endpoint = f'["tcp/127.0.0.1:{port}"]'
     overrides = [*args.overrides, f"bus.router_listen={endpoint}", f"bus.connect={endpoint}",
                  f"camera.scene={json.dumps(scene)}", f"motion.sim_speed={args.speed}"]
-    try:
-        config = config_from_args(argparse.Namespace(config=args.config, overrides=overrides))
-        services = select(load_compose(), ["viewer"] if args.viewer else [])
-    except (ConfigError, ComposeError) as exc:
-        print(f"surfpath demo: {exc}", file=sys.stderr)
-        return 2
+    config = config_from_args(argparse.Namespace(config=args.config, overrides=overrides))
+    services = select(load_compose(), ["viewer"] if args.viewer else [])
     env = bus_env_for(config)
     env.update({"SURFPATH__CAMERA__SCENE": json.dumps(scene),
                 "SURFPATH__RECORDER__DIRECTORY": json.dumps(str(out)),

@@ -24,7 +24,8 @@ from pathlib import Path
 import yaml
 
 from common.bus import Bus
-from common.config import Config, ConfigError, add_config_args, config_from_args
+from common.cli import command
+from common.config import Config, add_config_args, config_from_args
 from common.log import setup_logging
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -244,6 +245,7 @@ def _parser(prog: str) -> argparse.ArgumentParser:
     return parser
 
 
+@command("surfpath up", (ComposeError,))
 def main(argv: list[str] | None = None) -> int:
     parser = _parser("surfpath up")
     parser.add_argument("--viewer", action="store_true", help="also start the Rerun viewer")
@@ -251,12 +253,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ready-timeout", type=float, default=60.0)
     args = parser.parse_args(argv)
     log = setup_logging("up")
-    try:
-        config = config_from_args(args)
-        services = select(load_compose(args.file), ["viewer"] if args.viewer else [], args.only)
-    except (ConfigError, ComposeError) as exc:
-        print(f"surfpath up: {exc}", file=sys.stderr)
-        return 2
+    config = config_from_args(args)
+    services = select(load_compose(args.file), ["viewer"] if args.viewer else [], args.only)
     extra = bus_env_for(config)
     if args.config:
         extra["SURFPATH_CONFIG"] = str(Path(args.config).resolve())
@@ -292,16 +290,13 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+@command("surfpath status", (ComposeError,))
 def status_main(argv: list[str] | None = None) -> int:
     parser = _parser("surfpath status")
     args = parser.parse_args(argv)
     setup_logging("status", "WARNING")
-    try:
-        config = config_from_args(args)
-        services = load_compose(args.file)
-    except (ConfigError, ComposeError) as exc:
-        print(f"surfpath status: {exc}", file=sys.stderr)
-        return 2
+    config = config_from_args(args)
+    services = load_compose(args.file)
     with Bus(config, f"status-{os.getpid()}") as bus:
         time.sleep(0.5)
         alive = bus.alive_services(timeout=2.0)

@@ -8,6 +8,7 @@ import sys
 
 import numpy as np
 
+from common.cli import command
 from services.targets import paths
 
 
@@ -50,35 +51,32 @@ def _summary(saved: paths.SavedPath) -> dict:
     return summary
 
 
+@command("surfpath path", (paths.PathFileError, ValueError))
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(sys.argv[1:] if argv is None else argv)
-    try:
-        if args.action == "show":
-            saved = paths.load_path(args.file)
-            print(json.dumps({"metadata": saved.metadata, "summary": _summary(saved)}, indent=2))
-            if args.poses:
-                np.savetxt(sys.stdout, saved.targets.camera_poses, fmt="%.6f",
-                           header="camera poses: x y z qx qy qz qw")
-        elif args.action == "import":
-            saved = paths.import_original(args.npy, frame=args.frame, z_offset=args.z_offset)
-            out = paths.save_path(args.out, saved)
-            print(f"imported {len(saved)} {args.frame} poses from {args.npy} into {out}")
-        elif args.action == "export":
-            saved = paths.load_path(args.file)
-            out = paths.export_original(args.npy, saved, frame=args.frame)
-            print(f"exported {len(saved)} {args.frame} poses to {out}")
-        elif args.action == "offset":
-            offset = np.array([args.x, args.y, args.z])
-            saved = paths.offset_path(paths.load_path(args.file), offset)
-            out = paths.save_path(args.out, saved)
-            print(f"wrote {len(saved)} targets moved by ({args.x}, {args.y}, {args.z}) m to {out}")
-        else:
-            saved = paths.load_path(args.files[0])
-            for name in args.files[1:]:
-                saved = paths.append_paths(saved, paths.load_path(name))
-            out = paths.save_path(args.out, saved)
-            print(f"wrote {len(saved)} targets from {len(args.files)} files to {out}")
-    except (paths.PathFileError, ValueError) as exc:
-        print(f"surfpath path: {exc}", file=sys.stderr)
-        return 2
+    if args.action == "show":
+        saved = paths.load_path(args.file)
+        print(json.dumps({"metadata": saved.metadata, "summary": _summary(saved)}, indent=2))
+        if args.poses:
+            np.savetxt(sys.stdout, saved.targets.camera_poses, fmt="%.6f",
+                       header="camera poses: x y z qx qy qz qw")
+    elif args.action == "import":
+        saved = paths.import_original(args.npy, frame=args.frame, z_offset=args.z_offset)
+        out = paths.save_path(args.out, saved)
+        print(f"imported {len(saved)} {args.frame} poses from {args.npy} into {out}")
+    elif args.action == "export":
+        saved = paths.load_path(args.file)
+        out = paths.export_original(args.npy, saved, frame=args.frame)
+        print(f"exported {len(saved)} {args.frame} poses to {out}")
+    elif args.action == "offset":
+        offset = np.array([args.x, args.y, args.z])
+        saved = paths.offset_path(paths.load_path(args.file), offset)
+        out = paths.save_path(args.out, saved)
+        print(f"wrote {len(saved)} targets moved by ({args.x}, {args.y}, {args.z}) m to {out}")
+    else:
+        saved = paths.load_path(args.files[0])
+        for name in args.files[1:]:
+            saved = paths.append_paths(saved, paths.load_path(name))
+        out = paths.save_path(args.out, saved)
+        print(f"wrote {len(saved)} targets from {len(args.files)} files to {out}")
     return 0

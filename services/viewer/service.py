@@ -19,7 +19,8 @@ import zenoh
 
 from common import messages as m
 from common.bus import Bus, Subscription
-from common.config import Config, ConfigError, add_config_args, config_from_args
+from common.cli import command, existing_file
+from common.config import Config, add_config_args, config_from_args
 from common.keys import Keys
 from common.log import setup_logging
 from common.service import service_main
@@ -121,6 +122,7 @@ def view_file(path: Path, rec: rr.RecordingStream, scene: Scene, keys: Keys) -> 
     return counts
 
 
+@command("surfpath view")
 def view_main(argv: list[str] | None = None) -> int:
     """`surfpath view [FILE.mcap]`: a recording without the bus, or the live bus."""
     argv = sys.argv[1:] if argv is None else list(argv)
@@ -132,14 +134,8 @@ def view_main(argv: list[str] | None = None) -> int:
     if args.file is None:
         return main(argv)
     setup_logging("view")
-    if not args.file.is_file():
-        print(f"surfpath view: {args.file} does not exist", file=sys.stderr)
-        return 2
-    try:
-        config = config_from_args(args)
-    except ConfigError as exc:
-        print(f"surfpath view: configuration error: {exc}", file=sys.stderr)
-        return 2
+    existing_file(args.file)
+    config = config_from_args(args)
     keys = Keys(config.bus.prefix)
     rec, scene = _setup(args, keys)
     counts = view_file(args.file, rec, scene, keys)
