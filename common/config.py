@@ -128,6 +128,8 @@ class RecorderConfig:
     rotate_mb: float = param(2048.0, lo=1.0)
     rotate_s: float = param(0.0, lo=0.0, doc="0: never rotate by duration")
     keys: list[str] = param(["**"], doc="key expressions under the prefix to record")
+    backlog_mb: float = param(256.0, lo=0.0, doc="memory for messages (not frames) held "
+                              "while the disk cannot be written")
 
 
 @dataclass

@@ -208,9 +208,83 @@ def test_unwritable_directory_is_reported_and_recorder_stays_alive(make_bus, por
         assert not bus.wait_for_services(["recorder"], timeout=5)
     finally:
         log = stop_service(proc)
+    first, *later = [e for e in errors if e.service == "recorder"]
+    assert "cannot write recording" in first.reason and "a-file" in first.reason, log
+    # One report for the episode; at the stop, one naming what was never recorded: the
+    # five statuses and the recorder's own first report.
+    assert [e.reason.rsplit("; ", 1)[-1] for e in later] in ([], ["6 messages not recorded"])
+    assert "6 lost to write errors" in log
+
+
+@pytest.fixture
+def small_disk(tmp_path: Path):
+    """A 4 MB tmpfs of its own, so filling it up disturbs nothing else."""
+    if os.geteuid() != 0:
+        pytest.skip("mounting a small tmpfs needs root")
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=4m", "tmpfs", str(disk)],
+                          capture_output=True, text=True)
+    if done.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {done.stderr.strip()}")
+    yield disk
+    subprocess.run(["umount", "-l", str(disk)], check=True)
+
+
+def _fill(path: Path) -> int:
+    written = 0
+    with open(path, "wb", buffering=0) as ballast:
+        try:
+            while True:
+                written += ballast.write(b"\0" * 65536)
+        except OSError:
+            pass
+    return written
+
+
+def test_full_disk_is_reported_and_no_message_is_lost(make_bus, port: int, small_disk: Path):
+    bus = make_bus("test-publisher")
+    errors: list[m.ErrorReport] = []
+    bus.subscribe(bus.keys.error, m.ErrorReport, errors.append)
+    directory = small_disk / "recordings"
+    proc = _recorder(port, directory, "--set", "recorder.flush_interval_s=0.1")
+    status = bus.publisher(bus.keys.session_status, m.SessionStatus)
+    frames = bus.publisher(bus.keys.camera_frame("d435"), m.RgbdFrame)
+
+    def send(step: str, n: int) -> None:
+        for i in range(n):
+            status.put(m.SessionStatus(request_id="s", state="running", step=f"{step}-{i}"))
+
+    try:
+        _wait_ready(bus, proc)
+        send("before", 10)
+        time.sleep(0.5)
+        filled = _fill(small_disk / "ballast")
+        for seq in range(3):  # frames to a full disk: dropped, and counted
+            frames.put(rgbd_frame(seq, width=640, height=480))
+        send("during", 20)
+        assert wait_until(lambda: any("No space left" in e.reason for e in errors), 10), \
+            stop_service(proc)
+        assert proc.poll() is None and not bus.wait_for_services(["recorder"], timeout=2)
+        (small_disk / "ballast").unlink()
+        time.sleep(2.5)  # the recorder retries every 2 s
+        send("after", 5)
+        time.sleep(1.0)
+    finally:
+        log = stop_service(proc)
+    assert proc.returncode == 0, log
+    print(f"filled {filled / 1e6:.1f} MB; recorder: {log.splitlines()[-1]}")
+    steps = set()
+    for path in sorted(directory.glob("*.mcap")):
+        assert path.stat().st_size > 0, path  # no empty files left behind by the retries
+        steps |= {decode_recorded(r).step for r in RecordingReader(path)
+                  if r.message_type == "SessionStatus"}
+    expected = {f"{p}-{i}" for p, n in (("before", 10), ("during", 20), ("after", 5))
+                for i in range(n)}
+    assert expected <= steps, sorted(expected - steps)
     reports = [e for e in errors if e.service == "recorder"]
-    assert len(reports) == 1 and "cannot write recording" in reports[0].reason, log
-    assert "a-file" in reports[0].reason
+    assert len(reports) == 1 and "holding messages in memory" in reports[0].reason, reports
+    assert "recording again" in log
 
 
 def test_recorder_keeps_up_with_concurrent_writers(tmp_path: Path) -> None:

@@ -13,7 +13,7 @@ import zenoh
 from common.bus import Bus, Subscription
 from common.config import Config
 from common.service import service_main
-from services.recorder.writer import McapRecorder, RecorderError
+from services.recorder.writer import McapRecorder, Pending, RecorderError
 
 log = logging.getLogger(__name__)
 
@@ -30,7 +30,11 @@ def sample_time_ns(sample: Any) -> int | None:
 
 
 class RecorderService:
-    """Subscribes to the recorded keys and writes each sample, reporting failures."""
+    """Subscribes to the recorded keys and writes each sample, reporting failures.
+
+    While the disk fails (full, unwritable) every message but camera frames is held in
+    memory, up to `recorder.backlog_mb`, and written first once a file can be written
+    again; frames, and messages beyond the budget, are counted as lost."""
 
     def __init__(self, bus: Bus, config: Config, recorder: McapRecorder | None = None):
         self.bus = bus
@@ -38,14 +42,18 @@ class RecorderService:
         self.recorder = recorder or McapRecorder.from_config(config.recorder, bus.keys)
         self.patterns = [zenoh.KeyExpr(f"{self.keys.prefix}/{k}") for k in config.recorder.keys]
         self._frames = zenoh.KeyExpr(self.keys.camera_frame("*"))
+        self._backlog_budget = int(config.recorder.backlog_mb * 1e6)
         self._subs: list[Subscription] = []
         self._stop = threading.Event()
         self._timer = threading.Thread(target=self._flush_loop, name="recorder-flush",
                                        daemon=True)
         self._reported: set[str] = set()
+        self._backlog: list[Pending] = []
+        self._backlog_bytes = 0
+        self.lost = 0  # messages that never reached a file
         self._failing_since: float | None = None
         self._last_attempt = 0.0
-        self._lock = threading.Lock()
+        self._lock = threading.Lock()  # one writer at a time, so the backlog stays in order
 
     def start(self) -> None:
         for pattern in self.patterns:
@@ -61,18 +69,27 @@ class RecorderService:
         self._timer.join(2.0)
         for sub in self._subs:
             sub.undeclare()
-        try:
-            self.recorder.close()
-        except RecorderError as exc:
-            self.bus.report_error(self.keys.everything, str(exc))
+        with self._lock:
+            try:
+                self._write_all([])
+                self.recorder.close()
+            except RecorderError as exc:
+                self._hold(exc.unwritten)
+                self.lost += len(self._backlog)
+                self.bus.report_error(self.keys.everything, f"{exc}; {len(self._backlog)} "
+                                      f"messages not recorded")
         log.info("recorded %d messages in %d file(s); %d frames dropped from the queue, "
                  "%d lost to write errors", self.recorder.stats.messages,
-                 len(self.recorder.stats.files), self.frames_dropped,
-                 self.recorder.stats.lost_to_errors)
+                 len(self.recorder.stats.files), self.frames_dropped, self.lost)
 
     @property
     def frames_dropped(self) -> int:
         return sum(s.stats.dropped for s in self._subs)
+
+    @property
+    def held(self) -> int:
+        """Messages waiting in memory for the disk to work again."""
+        return len(self._backlog)
 
     def _on_reliable(self, item: tuple[str, bytes, Any]) -> None:
         if self._frames.intersects(item[0]):
@@ -85,41 +102,80 @@ class RecorderService:
 
     def _record(self, item: tuple[str, bytes, Any]) -> None:
         key, payload, sample = item
+        message = (key, payload, sample_time_ns(sample))
         with self._lock:
-            if self._failing_since is not None:
-                if time.monotonic() - self._last_attempt < RETRY_S:
-                    self.recorder.stats.lost_to_errors += 1
-                    return
-        try:
-            written = self.recorder.write(key, payload, sample_time_ns(sample))
-        except RecorderError as exc:
-            self._on_error(exc)
-            return
-        with self._lock:
-            if self._failing_since is not None:
-                log.info("recording again after %.1f s of write errors",
-                         time.monotonic() - self._failing_since)
-                self._failing_since = None
-        if not written and key not in self._reported:
-            self._reported.add(key)
-            self.bus.report_error(key, "no message type for this key: not recorded")
+            if (self._failing_since is not None
+                    and time.monotonic() - self._last_attempt < RETRY_S):
+                self._hold([message])
+                return
+            skipped = self._attempt([message])
+        for key in skipped:
+            if key not in self._reported:
+                self._reported.add(key)
+                self.bus.report_error(key, "no message type for this key: not recorded")
 
-    def _on_error(self, exc: RecorderError) -> None:
-        with self._lock:
-            first = self._failing_since is None
-            if first:
-                self._failing_since = time.monotonic()
-            self._last_attempt = time.monotonic()
+    def _attempt(self, messages: list[Pending]) -> list[str]:
+        """Write the backlog and `messages` (lock held); returns the keys with no type."""
+        try:
+            skipped = self._write_all(messages)
+            if self._failing_since is not None:  # recovered only once it is on disk
+                self.recorder.flush_if_due(force=True)
+        except RecorderError as exc:
+            self._failed(exc)
+            return []
+        if self._failing_since is not None:
+            log.info("recording again after %.1f s of write errors; wrote the messages "
+                     "held meanwhile", time.monotonic() - self._failing_since)
+            self._failing_since = None
+        return skipped
+
+    def _write_all(self, messages: list[Pending]) -> list[str]:
+        """Write the backlog, then `messages`; returns the keys with no message type. On a
+        failure the backlog is everything not on disk, in order, and the error is raised."""
+        pending, self._backlog, self._backlog_bytes = self._backlog + messages, [], 0
+        skipped = []
+        for i, (key, payload, stamp) in enumerate(pending):
+            try:
+                if not self.recorder.write(key, payload, stamp):
+                    skipped.append(key)
+            except RecorderError as exc:
+                exc.unwritten += pending[i + 1:]
+                raise
+        return skipped
+
+    def _hold(self, messages: list[Pending]) -> None:
+        for message in messages:
+            size = len(message[1])
+            if (self._frames.intersects(message[0])
+                    or self._backlog_bytes + size > self._backlog_budget):
+                self.lost += 1
+            else:
+                self._backlog.append(message)
+                self._backlog_bytes += size
+
+    def _failed(self, exc: RecorderError) -> None:
+        """Called with the lock held."""
+        self._hold(exc.unwritten)
+        first = self._failing_since is None
+        if first:
+            self._failing_since = time.monotonic()
+        self._last_attempt = time.monotonic()
         if first:  # one report per failing episode, not one per message
-            self.bus.report_error(self.keys.everything, str(exc))
+            self.bus.report_error(self.keys.everything, f"{exc}; holding messages in "
+                                  f"memory (frames are dropped) until it can write again")
 
     def _flush_loop(self) -> None:
         interval = self.recorder.flush_interval_s / 2
         while not self._stop.wait(interval):
-            try:
-                self.recorder.flush_if_due()
-            except RecorderError as exc:
-                self._on_error(exc)
+            with self._lock:
+                if self._failing_since is not None:
+                    if time.monotonic() - self._last_attempt >= RETRY_S and self._backlog:
+                        self._attempt([])
+                    continue
+                try:
+                    self.recorder.flush_if_due()
+                except RecorderError as exc:
+                    self._failed(exc)
 
 
 def _factory(bus: Bus, config: Config, args: argparse.Namespace) -> RecorderService:

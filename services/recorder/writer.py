@@ -32,8 +32,17 @@ COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
                "none": CompressionType.NONE}
 
 
+# One message as the recorder takes it: key, msgpack payload, publish time (ns) or None.
+Pending = tuple[str, bytes, "int | None"]
+
+
 class RecorderError(OSError):
-    """A recording file could not be opened or written."""
+    """A recording file could not be opened or written. `unwritten` holds, in order, the
+    messages that did not reach the disk (the failed chunk's), so the caller can keep them."""
+
+    def __init__(self, message: str, unwritten: list[Pending] | None = None):
+        super().__init__(message)
+        self.unwritten = list(unwritten or [])
 
 
 def schema_bytes(cls: type[m.Message]) -> bytes:
@@ -58,7 +67,6 @@ class RecorderStats:
     payload_bytes: int = 0
     files: list[Path] = field(default_factory=list)
     skipped_keys: set[str] = field(default_factory=set)
-    lost_to_errors: int = 0
 
 
 class McapRecorder:
@@ -87,8 +95,9 @@ class McapRecorder:
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._sequence: dict[str, int] = {}
-        self._unflushed = 0
+        self._unflushed: list[Pending] = []  # in the open chunk, not yet handed to the OS
         self._unflushed_bytes = 0
+        self._on_disk = 0  # messages of the open file handed to the OS
         self._last_flush = time.monotonic()
 
     @classmethod
@@ -104,13 +113,15 @@ class McapRecorder:
     def write(self, key: str, payload: bytes, publish_time_ns: int | None = None) -> bool:
         """Record one payload; False when the key carries no surfpath message type.
 
-        Raises RecorderError when the file cannot be opened or written; the recorder then
-        drops that file and opens a new one on the next write.
+        Raises RecorderError, carrying the messages that did not reach the disk, when the
+        file cannot be opened or written; the recorder then drops that file (deleting it if
+        nothing of it reached the disk) and opens a new one on the next write.
         """
         cls = self.keys.message_type(key)
         if cls is None:
             self.stats.skipped_keys.add(key)
             return False
+        message = (key, payload, publish_time_ns)
         with self._lock:
             try:
                 if self._writer is not None and self._age_due():
@@ -118,6 +129,10 @@ class McapRecorder:
                 if self._writer is None:
                     self._open()
                 channel = self._channel(key, cls)
+                self._unflushed.append(message)
+                self._unflushed_bytes += len(payload)
+                self.stats.messages += 1
+                self.stats.payload_bytes += len(payload)
                 # Log time is taken under the lock so the file is in log-time order.
                 log_time = self._clock_ns()
                 seq = self._sequence[key] = self._sequence.get(key, 0) + 1
@@ -125,28 +140,25 @@ class McapRecorder:
                                          publish_time=publish_time_ns or log_time, sequence=seq)
                 self._file.messages += 1
                 self._file.payload_bytes += len(payload)
-                self.stats.messages += 1
-                self.stats.payload_bytes += len(payload)
-                self._unflushed += 1
-                self._unflushed_bytes += len(payload)
                 self._flush_if_due()
                 if self._stream.tell() + self._unflushed_bytes >= self.rotate_bytes:
                     self._finish()
             except OSError as exc:
-                self.stats.lost_to_errors += self._unflushed or 1
-                self._abandon()
-                raise RecorderError(f"cannot write recording in {self.directory}: {exc}") from exc
+                if not self._unflushed or self._unflushed[-1] is not message:
+                    self._unflushed.append(message)  # it failed before reaching the chunk
+                    self.stats.messages += 1
+                    self.stats.payload_bytes += len(payload)
+                raise self._failed("cannot write recording", exc) from exc
         return True
 
-    def flush_if_due(self) -> None:
-        """Close the open chunk when it is older than the flush interval (a timer calls it)."""
+    def flush_if_due(self, force: bool = False) -> None:
+        """Close the open chunk when it is older than the flush interval (a timer calls
+        it), or now with `force`: then what was written has reached the OS."""
         with self._lock:
             try:
-                self._flush_if_due()
+                self._flush_if_due(force)
             except OSError as exc:
-                self.stats.lost_to_errors += self._unflushed
-                self._abandon()
-                raise RecorderError(f"cannot write recording in {self.directory}: {exc}") from exc
+                raise self._failed("cannot write recording", exc) from exc
 
     def close(self) -> None:
         """Finish the open file: last chunk, summary, index, footer."""
@@ -154,8 +166,7 @@ class McapRecorder:
             try:
                 self._finish()
             except OSError as exc:
-                self._abandon()
-                raise RecorderError(f"cannot finish recording in {self.directory}: {exc}") from exc
+                raise self._failed("cannot finish recording", exc) from exc
 
     # -- internals, called with the lock held
 
@@ -175,6 +186,7 @@ class McapRecorder:
         self._schemas.clear()
         self._channels.clear()
         self._sequence.clear()
+        self._on_disk = 0
         self._last_flush = time.monotonic()
         self.stats.files.append(path)
         log.info("recording to %s", path)
@@ -192,13 +204,16 @@ class McapRecorder:
                           "prefix": self.keys.prefix})
         return channel
 
-    def _flush_if_due(self) -> None:
+    def _flush_if_due(self, force: bool = False) -> None:
         if self._writer is None or not self._unflushed:
             return
-        if (self._unflushed_bytes >= self.chunk_size
+        if (force or self._unflushed_bytes >= self.chunk_size
                 or time.monotonic() - self._last_flush >= self.flush_interval_s):
             self._writer.flush()
-            self._unflushed = self._unflushed_bytes = 0
+            self._stream.flush()  # the chunk is the OS's now: a full disk shows here
+            self._on_disk += len(self._unflushed)
+            self._unflushed.clear()
+            self._unflushed_bytes = 0
             self._last_flush = time.monotonic()
 
     def _age_due(self) -> bool:
@@ -213,14 +228,26 @@ class McapRecorder:
         log.info("closed %s: %d messages, %.1f MB of payload", self._file.path,
                  self._file.messages, self._file.payload_bytes / 1e6)
         self._writer = self._stream = self._file = None
-        self._unflushed = self._unflushed_bytes = 0
+        self._unflushed.clear()
+        self._unflushed_bytes = 0
 
-    def _abandon(self) -> None:
-        """Drop a file that failed; what reached the disk stays readable as truncated."""
+    def _failed(self, what: str, exc: OSError) -> RecorderError:
+        """Drop the failed file and hand back what did not reach the disk. What did stays
+        readable as a truncated file; a file that got nothing is deleted, so a disk that
+        stays full does not fill the folder with empty files."""
+        error = RecorderError(f"{what} in {self.directory}: {exc}", self._unflushed)
+        self.stats.messages -= len(self._unflushed)
+        self.stats.payload_bytes -= sum(len(p) for _, p, _ in self._unflushed)
+        path = self._file.path if self._file and not self._on_disk else None
         if self._stream is not None:
             try:
                 self._stream.close()
             except OSError:
                 log.debug("closing a failed recording also failed", exc_info=True)
+        if path is not None:
+            path.unlink(missing_ok=True)
+            self.stats.files.remove(path)
         self._writer = self._stream = self._file = None
-        self._unflushed = self._unflushed_bytes = 0
+        self._unflushed = []
+        self._unflushed_bytes = 0
+        return error
