@@ -8,7 +8,7 @@ import pytest
 from common.robot import ACCELERATION_LIMITS, joint_limits
 from services.motion.trajectory import (Limits, TrajectoryError, build_trajectory,
                                         finite_difference_peaks, move_trajectory,
-                                        segment_timing)
+                                        playback_rate_step, segment_timing)
 
 LIMITS = joint_limits()
 
@@ -52,6 +52,48 @@ def test_passes_through_every_target_at_rest_and_dwells() -> None:
     np.testing.assert_allclose(dq_mid, 0.0, atol=1e-12)
     assert dwell.targets_reached(dwell.target_times[2]) == 3
     assert dwell.max_joint_jump_rad == pytest.approx(np.abs(np.diff(Q[1:], axis=0)).max())
+
+
+def play(tr, stop_at: float, resume_at: float | None = None, dt: float = 0.01):
+    """Play `tr` as the simulated arm does (its 100 Hz clock), braking at `stop_at` and
+    speeding up again at `resume_at`; returns positions, velocities and the last rate."""
+    t, rate, clock = 0.0, 1.0, 0.0
+    q, dq = tr.sample(0.0)
+    positions, velocities = [q[0]], [dq[0]]
+    while t < tr.duration_s and clock < tr.duration_s + 10.0:
+        clock += dt
+        target = 0.0 if clock >= stop_at else 1.0
+        if resume_at is not None and clock >= resume_at:
+            target = 1.0
+        t = min(t + rate * dt, tr.duration_s)
+        q, dq = tr.sample(t)
+        rate = playback_rate_step(rate, target, velocities[-1], dq[0], tr.limits, dt)
+        positions.append(q[0])
+        velocities.append(dq[0] * rate)
+        if rate == 0.0 and resume_at is None:
+            break
+    return np.array(positions), np.array(velocities), rate
+
+
+def test_braking_stays_on_the_path_within_the_acceleration_limits() -> None:
+    limits = Limits.scaled(0.5, 0.5)
+    Q = random_waypoints(4, seed=11, spread=0.6)
+    tr = build_trajectory(Q[0], Q[1:], limits)
+    _, q_full, _ = tr.sample_uniform(1000.0)
+    dt = 0.01
+    # Stops in every phase: speeding up, cruising, slowing down, at a waypoint.
+    for stop_at in np.linspace(0.05, tr.duration_s - 0.05, 23):
+        q, dq, rate = play(tr, stop_at)
+        assert rate == 0.0, stop_at
+        accel = np.abs(np.diff(dq, axis=0)).max(axis=0) / dt
+        assert (accel <= limits.acceleration * (1 + 1e-9)).all(), \
+            (stop_at, accel / limits.acceleration)
+        # On the planned path: where it stops, the full-speed run passes too.
+        assert np.abs(q[-1] - q_full).max(axis=1).min() < 1e-2
+    q, dq, _ = play(tr, stop_at=0.4 * tr.duration_s, resume_at=0.5 * tr.duration_s)
+    accel = np.abs(np.diff(dq, axis=0)).max(axis=0) / dt
+    assert (accel <= limits.acceleration * (1 + 1e-9)).all()
+    np.testing.assert_allclose(q[-1], Q[-1], atol=1e-9)  # resumed, it finishes the path
 
 
 def test_segment_timing_is_the_closed_form() -> None:

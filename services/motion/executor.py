@@ -5,9 +5,9 @@ report the joint state, follow a trajectory (blocking until it ends), and stop, 
 or resume it from another thread. `SimulatedArm` plays trajectories in real time (times
 `sim_speed`) on one clock thread, which publishes the joint state at `joint_state_hz`
 while moving and at `idle_hz` while idle, so the camera always knows the arm's pose.
-Stop and pause do not freeze the arm on the spot: the playback rate ramps down to zero
-over the time the slowest-braking joint needs at full speed (v_max / a_max), as a real
-arm brakes along its path; resume ramps it back up.
+Stop and pause do not freeze the arm on the spot: the arm brakes along its path, the
+playback rate falling to zero as fast as the joint acceleration limits allow
+(`playback_rate_step`); resume speeds it up again the same way.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ import numpy as np
 
 from common import messages as m
 from common.robot import ARM_JOINTS
-from services.motion.trajectory import Trajectory
+from services.motion.trajectory import Trajectory, playback_rate_step
 
 log = logging.getLogger(__name__)
 
@@ -89,8 +89,6 @@ class _Playback:
         self.status = ""
         self.started = time.monotonic()
         self.last_tick = self.started
-        braking = trajectory.limits.velocity / trajectory.limits.acceleration
-        self.ramp_s = float(braking.max())
 
 
 class SimulatedArm(ArmBackend):
@@ -183,13 +181,11 @@ class SimulatedArm(ArmBackend):
         play = self._play
         dt = (now - play.last_tick) * self.sim_speed
         play.last_tick = now
-        step = dt / play.ramp_s if play.ramp_s > 0 else 1.0
-        if play.rate < play.target_rate:
-            play.rate = min(play.target_rate, play.rate + step)
-        elif play.rate > play.target_rate:
-            play.rate = max(play.target_rate, play.rate - step)
-        play.t = min(play.t + play.rate * dt, play.trajectory.duration_s)
-        q, dq = play.trajectory.sample(play.t)
+        trajectory = play.trajectory
+        play.t = min(play.t + play.rate * dt, trajectory.duration_s)
+        q, dq = trajectory.sample(play.t)
+        play.rate = playback_rate_step(play.rate, play.target_rate, self._dq, dq[0],
+                                       trajectory.limits, dt)
         self._q, self._dq = q[0], dq[0] * play.rate
         if play.t >= play.trajectory.duration_s:
             self._finish("completed")

@@ -79,17 +79,23 @@ class Trajectory:
 
     def sample(self, t: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
         """Joint positions and velocities at times t (clamped to the trajectory)."""
+        q, dq, _ = self.sample_with_acceleration(t)
+        return q, dq
+
+    def sample_with_acceleration(self, t: np.ndarray | float
+                                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Joint positions, velocities and accelerations at times t."""
         t = np.atleast_1d(np.asarray(t, dtype=float))
         if not len(self.starts):
             q = np.repeat(self.waypoints[:1], len(t), axis=0)
-            return q, np.zeros_like(q)
+            return q, np.zeros_like(q), np.zeros_like(q)
         k = np.clip(np.searchsorted(self.starts, t, side="right") - 1, 0, len(self.starts) - 1)
         T, ta = self.durations[k], self.ramps[k]
         tau = np.clip(t - self.starts[k], 0.0, T)
-        s, ds = _profile(tau, T, ta)
+        s, ds, dds = _profile(tau, T, ta)
         q0, q1 = self.waypoints[k], self.waypoints[k + 1]
         dq = q1 - q0
-        return q0 + s[:, None] * dq, ds[:, None] * dq
+        return q0 + s[:, None] * dq, ds[:, None] * dq, dds[:, None] * dq
 
     def sample_uniform(self, hz: float = 100.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(times, q, dq) at `hz`, the last sample at the end."""
@@ -106,8 +112,9 @@ class Trajectory:
         return int(np.searchsorted(arrivals, t + 1e-9, side="right"))
 
 
-def _profile(tau: np.ndarray, T: np.ndarray, ta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Normalised trapezoid s(tau) and ds/dt for duration T, ramp ta (arrays)."""
+def _profile(tau: np.ndarray, T: np.ndarray, ta: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Normalised trapezoid s(tau), ds/dt and d2s/dt2 for duration T, ramp ta (arrays)."""
     safe_T = np.where(T > 0, T, 1.0)
     safe_ta = np.where(ta > 0, ta, 1.0)
     vc = 1.0 / np.maximum(safe_T - ta, 1e-12)
@@ -118,8 +125,9 @@ def _profile(tau: np.ndarray, T: np.ndarray, ta: np.ndarray) -> tuple[np.ndarray
     braking = 1.0 - 0.5 * a * (T - tau) ** 2
     s = np.where(rising, 0.5 * a * tau**2, np.where(falling, braking, cruise))
     ds = np.where(rising, a * tau, np.where(falling, a * (T - tau), vc))
-    zero = T <= 0
-    return np.where(zero, 1.0, s), np.where(zero, 0.0, ds)
+    dds = np.where(rising, a, np.where(falling, -a, 0.0))
+    zero = (T <= 0) | (tau >= T)
+    return np.where(T <= 0, 1.0, s), np.where(zero, 0.0, ds), np.where(zero, 0.0, dds)
 
 
 def segment_timing(dq: np.ndarray, limits: Limits) -> tuple[float, float]:
@@ -175,6 +183,33 @@ def move_trajectory(q_start: np.ndarray, q_goal: np.ndarray, limits: Limits) -> 
     """One rest-to-rest move (to a start pose)."""
     return build_trajectory(q_start, np.asarray(q_goal, dtype=float)[None], limits,
                             target_ids=np.array([-1]))
+
+
+def playback_rate_step(rate: float, target_rate: float, arm_velocity: np.ndarray,
+                       path_velocity: np.ndarray, limits: Limits, dt: float) -> float:
+    """The rate to play a trajectory on at, when it is slowed (stop, pause) or sped up
+    again (resume) along its own path as fast as the joint acceleration limits allow.
+
+    The arm moved at `arm_velocity` one step `dt` ago; here the trajectory's own
+    velocity is `path_velocity`, so at rate r the arm moves at r * path_velocity. Each
+    moving joint bounds r so its velocity changes by at most a_max * dt; the rate goes
+    as far towards `target_rate` as all bounds allow (keeping it when, by rounding, they
+    do not overlap). A joint at rest bounds nothing, so a resting arm stops at once."""
+    if dt <= 0 or rate == target_rate:
+        return rate
+    v = np.asarray(path_velocity)
+    moving = np.abs(v) > 1e-12
+    if not moving.any():
+        return target_rate
+    step = limits.acceleration[moving] * dt
+    before = np.asarray(arm_velocity)[moving]
+    ends = np.stack([(before - step) / v[moving], (before + step) / v[moving]])
+    low, high = float(ends.min(axis=0).max()), float(ends.max(axis=0).min())
+    if low > high:
+        return rate
+    # Never past the target, nor away from it (that would leave the planned velocities).
+    return float(np.clip(np.clip(target_rate, low, high), min(rate, target_rate),
+                         max(rate, target_rate)))
 
 
 def finite_difference_peaks(times: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
