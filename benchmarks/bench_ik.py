@@ -21,7 +21,7 @@ from scipy.spatial.transform import Rotation
 from common.config import load_config
 from common.geometry import matrix_to_pose7
 from common.robot import CAMERA_FRAME, joint_limits
-from services.motion.collision import CollisionChecker
+from services.motion.collision import OBSTACLE_MARGIN_M, SEGMENT_STEP_RAD, CollisionChecker
 from services.motion.ik import IkSettings, IkSolver
 from services.motion.samples import wave_sheet_path
 
@@ -83,6 +83,7 @@ def run(quick: bool = False) -> dict:
     t0 = time.perf_counter()
     checker.check_many(q)
     figures["self_collision_checks_per_s"] = len(q) / (time.perf_counter() - t0)
+    figures["move_checks"] = _move_checks(checker, q)
     with_checks = IkSolver(IkSettings.from_config(config.motion), collision=checker)
     figures["with_self_collision"] = _rates(with_checks, path, seed, False, repeats)
     # Headline for benchmarks/run_all.py: the seeded path, fixed roll.
@@ -90,6 +91,30 @@ def run(quick: bool = False) -> dict:
     figures["ik_success_rate"] = figures["fixed_roll"]["success_rate"]
     figures["ik_free_roll_gain_points"] = figures["random_rolled"]["gain_points"]
     return figures
+
+
+def _move_checks(checker: CollisionChecker, q: np.ndarray) -> dict:
+    """The moves between consecutive targets: swept checks against checks every
+    SEGMENT_STEP_RAD on a joint only (the baseline, which a thin object can slip past)."""
+    moves = list(zip(q[:-1], q[1:]))
+    t0 = time.perf_counter()
+    for a, b in moves:
+        checker.segment_reason(a, b)
+    swept_s = time.perf_counter() - t0
+    counts = [max(int(np.ceil(np.abs(b - a).max() / SEGMENT_STEP_RAD)),
+                  int(np.ceil(checker.sweep_m(a, b) / (2 * OBSTACLE_MARGIN_M)))) - 1
+              for a, b in moves]
+    t0 = time.perf_counter()
+    baseline = 0
+    for a, b in moves:
+        n = int(np.ceil(np.abs(b - a).max() / SEGMENT_STEP_RAD))
+        checker.check_many(a + (np.arange(1, n) / n)[:, None] * (b - a))
+        baseline += max(n - 1, 0)
+    joint_step_s = time.perf_counter() - t0
+    return {"moves": len(moves), "swept_ms_per_move": swept_s / len(moves) * 1e3,
+            "joint_step_only_ms_per_move": joint_step_s / len(moves) * 1e3,
+            "configs_per_move_swept": float(np.mean(counts)),
+            "configs_per_move_joint_step_only": baseline / len(moves)}
 
 
 def main() -> int:
@@ -103,6 +128,11 @@ def main() -> int:
           f"free roll ({free['success_rate']:.1%}); with self-collision checks "
           f"{figures['with_self_collision']['poses_per_s_median']:.0f} poses/s "
           "(2 shared cores: pessimistic)")
+    mc = figures["move_checks"]
+    print(f"moves between targets: swept {mc['swept_ms_per_move']:.2f} ms/move "
+          f"({mc['configs_per_move_swept']:.1f} configurations) against "
+          f"{mc['joint_step_only_ms_per_move']:.2f} ms/move "
+          f"({mc['configs_per_move_joint_step_only']:.1f}) every 0.05 rad only")
     for name in ("reach_sweep", "random_rolled"):
         r = figures[name]
         print(f"{name}: {r['success_fixed_roll']:.1%} fixed roll -> "

@@ -312,3 +312,49 @@ def test_route_goes_around_an_obstacle_via_retreat_poses() -> None:
         prefix="block"))
     waypoints, reason = route(solver, inside, q0, q1)
     assert len(waypoints) == 0 and "block0" in reason
+
+
+def test_a_move_is_swept_so_a_thin_pin_cannot_slip_between_checks() -> None:
+    import open3d as o3d
+    import pinocchio as pin
+
+    from services.motion.collision import CollisionChecker, obstacles_from_meshes
+
+    config = load_config(env={})
+    q0 = np.array(config.start_poses["right_extended_med"].joints)
+    q1 = q0 + np.array([0.6, -0.2, 0.1, 0.2, 0.0, 0.1, 0.3])
+    clear = CollisionChecker([])
+
+    def corners(q: np.ndarray) -> np.ndarray:
+        """World corners of every moving body's bounding box at q."""
+        full = clear._q.copy()
+        full[clear._arm_index] = q
+        pin.framesForwardKinematics(clear.model, clear.data, full)
+        pin.updateGeometryPlacements(clear.model, clear.data, clear.geom, clear.geom_data)
+        out = []
+        for gid, obj in enumerate(clear.geom.geometryObjects):
+            if obj.parentJoint == 0:
+                continue
+            box = obj.geometry.aabb_local
+            local = np.array([[x, y, z] for x in (box.min_[0], box.max_[0])
+                              for y in (box.min_[1], box.max_[1])
+                              for z in (box.min_[2], box.max_[2])])
+            placement = clear.geom_data.oMg[gid]
+            out.append(local @ placement.rotation.T + placement.translation)
+        return np.vstack(out)
+
+    # The bound holds: no body corner moves farther than sweep_m on the move, or on a piece.
+    path = [corners(q0 + f * (q1 - q0)) for f in np.linspace(0, 1, 201)]
+    moved = np.linalg.norm(np.diff(path, axis=0), axis=2).sum(axis=0)
+    assert moved.max() <= clear.sweep_m(q0, q1)
+    assert clear.sweep_m(q0, q1) < 2.5 * moved.max()  # conservative, not wildly so
+
+    # A 2 mm pin where the fingertip passes half way. With joint steps of 1 rad alone
+    # nothing between the ends would be checked; the sweep finds it all the same.
+    fingertip = clear.geom.getGeometryId("panda_leftfinger_2")
+    corners((q0 + q1) / 2)
+    pin_mesh = o3d.geometry.TriangleMesh.create_box(0.002, 0.002, 0.01)
+    pin_mesh.translate(clear.geom_data.oMg[fingertip].translation - [0.001, 0.001, 0.005])
+    checker = CollisionChecker(obstacles_from_meshes([pin_mesh], prefix="pin"))
+    assert checker.reason(q0) == "" and checker.reason(q1) == ""
+    assert "pin0" in checker.segment_reason(q0, q1, step_rad=1.0)

@@ -6,6 +6,10 @@ The D435 on the hand is added as a box, checked against the links it can swing i
 Scene objects are world-fixed geometry: "object" and "distractor" meshes as BVH models,
 flat "ground" meshes as a slab below their surface, so a link under the floor counts too.
 The base link stands on the ground and is not checked against it.
+
+Moves between configurations are swept, not merely sampled: no point of the arm is
+farther than `OBSTACLE_MARGIN_M` from a checked configuration, and contact with the scene
+is counted within that margin, so a scene object cannot slip between two checks.
 """
 
 from __future__ import annotations
@@ -36,8 +40,11 @@ _CAMERA_MOUNT_LINKS = ("panda_hand", "panda_link7", "panda_leftfinger", "panda_r
 _FLAT_M = 0.01  # a ground mesh thinner than this is a floor: checked as a slab
 _SLAB_M = 1.0
 _FINGER_OPENING = 0.04
-# Joint-space spacing of the configurations checked along a move between two targets.
+# Joint-space spacing of the configurations checked along a move, for self-collisions.
 SEGMENT_STEP_RAD = 0.05
+# Scene contact counts within this distance; along a move the checked configurations lie
+# so close that no point of the arm moves more than twice this between two of them.
+OBSTACLE_MARGIN_M = 0.01
 
 
 @dataclass(frozen=True)
@@ -109,9 +116,48 @@ class CollisionChecker:
         self.data = self.model.createData()
         self.geom_data = pin.GeometryData(self.geom)
         self.pairs = len(self.geom.collisionPairs)
+        for k, pair in enumerate(self.geom.collisionPairs):
+            if self._link(pair.second).startswith("obstacle:"):
+                self.geom_data.collisionRequests[k].security_margin = OBSTACLE_MARGIN_M
+        self.reach = self._reach()
         log.debug("collision model: %d geometries, %d pairs, %d obstacles in %.0f ms",
                   len(self.geom.geometryObjects), self.pairs, len(self.obstacles),
                   (time.perf_counter() - t0) * 1e3)
+
+    def _reach(self) -> np.ndarray:
+        """(7,) for each arm joint, an upper bound on the distance from its origin to any
+        point of the arm beyond it, at any configuration: joint offsets down the chain plus
+        each body's farthest corner (of its bounding box) from the joint it rides on."""
+        pin = self._pin
+        pin.forwardKinematics(self.model, self.data, self._q)
+        pin.updateGeometryPlacements(self.model, self.data, self.geom, self.geom_data)
+        arm = [self.model.getJointId(n) for n in ARM_JOINTS]
+        offsets = [float(np.linalg.norm(self.model.jointPlacements[j].translation)) for j in arm]
+        reach = np.zeros(7)
+        for gid, obj in enumerate(self.geom.geometryObjects):
+            joint = obj.parentJoint
+            while joint not in arm and joint > 0:
+                joint = self.model.parents[joint]  # fingers ride on joint 7
+            if joint == 0:
+                continue  # the base and the scene do not move
+            k = arm.index(joint)
+            obj.geometry.computeLocalAABB()
+            box = obj.geometry.aabb_local
+            corners = np.array([[x, y, z] for x in (box.min_[0], box.max_[0])
+                                for y in (box.min_[1], box.max_[1])
+                                for z in (box.min_[2], box.max_[2])])
+            joint_to_body = self.data.oMi[joint].actInv(self.geom_data.oMg[gid])
+            far = np.linalg.norm(corners @ joint_to_body.rotation.T
+                                 + joint_to_body.translation, axis=1).max()
+            for j in range(k + 1):
+                reach[j] = max(reach[j], sum(offsets[j + 1:k + 1]) + far)
+        return reach
+
+    def sweep_m(self, q0: np.ndarray, q1: np.ndarray) -> float:
+        """An upper bound on how far any point of the arm moves on the straight
+        joint-space move q0 -> q1: each joint turns its distal bodies by at most
+        |dq_j| * reach_j."""
+        return float(np.abs(np.asarray(q1, dtype=float) - q0) @ self.reach)
 
     def _link(self, gid: int) -> str:
         obj = self.geom.geometryObjects[gid]
@@ -184,10 +230,14 @@ class CollisionChecker:
 
     def segment_reason(self, q0: np.ndarray, q1: np.ndarray,
                        step_rad: float = SEGMENT_STEP_RAD) -> str:
-        """"" when the straight joint-space move q0 -> q1 is collision-free, checked at
-        configurations no more than `step_rad` apart on any joint (ends excluded)."""
+        """"" when the straight joint-space move q0 -> q1 is collision-free (its ends are
+        the caller's to check). Checked configurations are no more than `step_rad` apart
+        on any joint, and so close that no point of the arm moves more than twice
+        OBSTACLE_MARGIN_M between two: every point of the sweep is within the margin of
+        a checked one, so the whole sweep stays clear of the scene."""
         q0, q1 = np.asarray(q0, dtype=float), np.asarray(q1, dtype=float)
-        count = int(np.ceil(np.abs(q1 - q0).max() / step_rad))
+        count = max(int(np.ceil(np.abs(q1 - q0).max() / step_rad)),
+                    int(np.ceil(self.sweep_m(q0, q1) / (2 * OBSTACLE_MARGIN_M))))
         for f in np.arange(1, count) / max(count, 1):
             reason = self.reason(q0 + f * (q1 - q0))
             if reason:
