@@ -14,6 +14,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from mcap.stream_reader import StreamReader
 
@@ -22,6 +23,7 @@ from common.config import load_config
 from conftest import ROOT, bus_overrides, free_port
 from services.session.client import run_session
 from services.session.up import Stack, bus_env_for, load_compose, select
+from services.targets.paths import load_path
 
 pytestmark = pytest.mark.slow
 
@@ -98,6 +100,9 @@ def test_session_on_a_second_scene_and_recovery_from_a_killed_service(stack_fact
     assert final.state == "done", final.message
     summary = final.outcome["summary"]
     assert summary["targets"] > 0 and summary["reachable"] > 0 and summary["profiles"] >= 2
+    saved = load_path(summary["saved_path"])  # with the configuration IK found per target
+    assert len(saved) == summary["targets"]
+    assert int(np.isfinite(saved.joints).all(axis=1).sum()) == summary["reachable"]
 
     # SIGKILL the profiler mid-session: it is restarted by supervisord and the session
     # either completes or fails within 10 s naming the profiler; it never hangs.

@@ -55,6 +55,30 @@ def test_append_round_trips_and_keeps_both_parts(tmp_path, plane_path):
     assert_same_targets(loaded.targets, joined.targets)
 
 
+def test_joint_angles_round_trip_and_follow_append_and_offset(tmp_path, plane_path, capsys):
+    n = len(plane_path)
+    joints = np.random.default_rng(3).uniform(-1, 1, (n, 7))
+    joints[[1, 4]] = np.nan  # unreachable targets
+    planned = paths.SavedPath(plane_path.targets, plane_path.metadata, joints)
+    loaded = paths.load_path(paths.save_path(tmp_path / "planned.npz", planned))
+    assert np.array_equal(loaded.joints, joints, equal_nan=True)
+    assert paths.load_path(paths.save_path(tmp_path / "plain.npz", plane_path)).joints is None
+    both = paths.append_paths(loaded, loaded)
+    assert both.joints.shape == (2 * n, 7)
+    assert paths.append_paths(loaded, plane_path).joints is None  # unknown for a part
+    assert paths.offset_path(loaded, np.zeros(3)).joints is loaded.joints
+    assert paths.offset_path(loaded, np.array([0.0, 0.05, 0.0])).joints is None
+    capsys.readouterr()
+    assert cli.main(["show", str(tmp_path / "planned.npz")]) == 0
+    assert json.loads(capsys.readouterr().out)["summary"]["joints"] == n - 2
+    half = joints.copy()
+    half[0, :3] = np.nan  # a row must be a whole solution or none
+    with pytest.raises(paths.PathFileError, match="all-NaN rows"):
+        paths.save_path(tmp_path / "bad.npz", paths.SavedPath(plane_path.targets, {}, half))
+    with pytest.raises(paths.PathFileError, match=r"joints has shape \(3, 7\)"):
+        paths.save_path(tmp_path / "bad.npz", paths.SavedPath(plane_path.targets, {}, joints[:3]))
+
+
 def test_offset_moves_every_pose_and_keeps_orientations(plane_path):
     moved = paths.offset_path(plane_path, np.array([0.1, -0.02, 0.03]))
     t0, t1 = plane_path.targets, moved.targets

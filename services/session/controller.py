@@ -305,7 +305,7 @@ class InspectionSession:
                     f"targets in {result.duration_s:.1f} s", 0.9)
         return result
 
-    def save(self, targets: m.InspectionTargets, scene: str) -> str:
+    def save(self, targets: m.InspectionTargets, scene: str, joints: np.ndarray) -> str:
         from services.targets.generate import Targets
         from services.targets.paths import SavedPath, new_metadata, save_path
 
@@ -314,7 +314,8 @@ class InspectionSession:
         path = Targets(targets.camera_poses, targets.tcp_poses, targets.surface_points,
                        targets.normals, targets.profile_ids)
         out = save_path(out, SavedPath(path, new_metadata(scene=scene,
-                                                          parameters=targets.parameters)))
+                                                          parameters=targets.parameters),
+                                       joints))
         self.summary["saved_path"] = str(out)
         self.report("save", f"path saved to {out}", 0.95, path=str(out))
         return str(out)
@@ -336,6 +337,7 @@ class InspectionSession:
         self.move_to(start_pose)
         targets = None
         executed = 0  # auto mode: targets of earlier iterations already visited
+        joints: list[np.ndarray] = []  # per iteration, IK's configuration for each target
         for iteration in range(iterations):
             rid = f"{self.request_id}-{iteration}"
             if iterations > 1:
@@ -345,11 +347,12 @@ class InspectionSession:
             chosen = self.clusters(rid, cluster_ids, interactive and iteration == 0)
             targets = self.profiles_and_targets(rid, mode, chosen, iteration)
             plan = self.check_ik(_tail(targets, executed))
+            joints.append(np.where(plan.reachable[:, None], plan.q, np.nan))
             if do_execute:
                 self.execute(rid, plan, interactive and iteration == 0)
             executed = len(targets.camera_poses)
         if targets is not None and cfg.pipeline.tgt_save and args.get("save", True):
-            self.save(targets, str(args.get("scene", cfg.camera.scene)))
+            self.save(targets, str(args.get("scene", cfg.camera.scene)), np.vstack(joints))
         self.summary["timings_ms"]["total"] = (time.perf_counter() - t_start) * 1e3
         self.summary["timings_ms"] = {k: round(v, 1) for k, v in
                                       self.summary["timings_ms"].items()}

@@ -44,7 +44,9 @@ def _summary(saved: paths.SavedPath) -> dict:
     t = saved.targets
     summary = {"targets": len(t), "profiles": int(len(np.unique(t.profile_ids))),
                "path_length_m": round(t.path_length_m, 6),
-               "mount_mismatch_m": paths.mount_mismatch_m(saved)}
+               "mount_mismatch_m": paths.mount_mismatch_m(saved),
+               "joints": None if saved.joints is None
+               else int(np.isfinite(saved.joints).all(axis=1).sum())}
     if len(t):
         summary["camera_bounds_m"] = [t.camera_poses[:, :3].min(0).round(4).tolist(),
                                       t.camera_poses[:, :3].max(0).round(4).tolist()]

@@ -1,8 +1,8 @@
 """Saved paths: save, load, append and offset inspection paths; the original's N x 7 layout.
 
 The file format is described in docs/path-format.md: a NumPy `.npz` archive (no pickles)
-holding the N x 7 camera and TCP pose arrays, surface points, normals, profile ids and a
-JSON metadata document.
+holding the N x 7 camera and TCP pose arrays, surface points, normals, profile ids, a
+JSON metadata document and, for planned paths, the arm configuration IK found per target.
 """
 
 from __future__ import annotations
@@ -37,6 +37,9 @@ def _now() -> str:
 class SavedPath:
     targets: Targets
     metadata: dict[str, Any] = field(default_factory=dict)
+    # (N, 7) Panda joint angles IK found for each target, NaN rows where unreachable;
+    # None when unknown (imported, or moved by an offset since).
+    joints: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.targets)
@@ -58,11 +61,24 @@ def save_path(path: str | Path, saved: SavedPath) -> Path:
     t = saved.targets
     meta = {**new_metadata(), **saved.metadata, "targets": len(t),
             "path_length_m": t.path_length_m}
+    extra = {}
+    if saved.joints is not None:
+        _check_joints(np.asarray(saved.joints), len(t), str(path))
+        extra["joints"] = np.asarray(saved.joints, dtype=np.float64)
     np.savez(path, camera_poses=t.camera_poses, tcp_poses=t.tcp_poses,
              surface_points=t.surface_points, normals=t.normals,
              profile_ids=t.profile_ids.astype(np.int32),
-             metadata=np.array(json.dumps(meta, sort_keys=True)))
+             metadata=np.array(json.dumps(meta, sort_keys=True)), **extra)
     return path
+
+
+def _check_joints(joints: np.ndarray, n: int, where: str) -> None:
+    if joints.shape != (n, 7):
+        raise PathFileError(f"{where}: joints has shape {joints.shape}, not ({n}, 7)")
+    missing = np.isnan(joints)
+    if np.isinf(joints).any() or (missing.any(axis=1) != missing.all(axis=1)).any():
+        raise PathFileError(f"{where}: joints must be finite rows, or all-NaN rows where "
+                            f"a target is unreachable")
 
 
 def load_path(path: str | Path) -> SavedPath:
@@ -96,7 +112,10 @@ def load_path(path: str | Path) -> SavedPath:
     if arrays["profile_ids"].shape != (n,):
         raise PathFileError(f"{path}: profile_ids has shape {arrays['profile_ids'].shape}")
     targets = Targets(*(arrays[name] for name in ARRAYS), arrays["profile_ids"])
-    return SavedPath(targets, meta)
+    joints = arrays.get("joints")
+    if joints is not None:
+        _check_joints(joints, n, str(path))
+    return SavedPath(targets, meta, joints)
 
 
 def append_paths(first: SavedPath, second: SavedPath) -> SavedPath:
@@ -110,11 +129,15 @@ def append_paths(first: SavedPath, second: SavedPath) -> SavedPath:
                        {"op": "append", "at": _now(), "targets": len(b),
                         "created": second.metadata.get("created", ""),
                         "scene": second.metadata.get("scene", "")}]
-    return SavedPath(a.concat(b), meta)
+    joints = None  # known for the joined path only when known for both
+    if first.joints is not None and second.joints is not None:
+        joints = np.vstack([first.joints, second.joints])
+    return SavedPath(a.concat(b), meta, joints)
 
 
 def offset_path(saved: SavedPath, offset: np.ndarray) -> SavedPath:
-    """The same path moved by a world-frame x/y/z offset (m), for replay elsewhere."""
+    """The same path moved by a world-frame x/y/z offset (m), for replay elsewhere. Its
+    joint angles no longer reach the moved poses and are dropped (unless the offset is 0)."""
     offset = np.asarray(offset, dtype=float)
     if offset.shape != (3,) or not np.isfinite(offset).all():
         raise ValueError(f"offset must be three finite numbers, got {offset!r}")
@@ -125,8 +148,9 @@ def offset_path(saved: SavedPath, offset: np.ndarray) -> SavedPath:
     meta = dict(saved.metadata)
     meta["history"] = [*saved.metadata.get("history", []),
                        {"op": "offset", "at": _now(), "offset_m": offset.tolist()}]
+    joints = saved.joints if not offset.any() else None
     return SavedPath(Targets(cam, tcp, t.surface_points + offset, t.normals.copy(),
-                             t.profile_ids.copy()), meta)
+                             t.profile_ids.copy()), meta, joints)
 
 
 def import_original(path: str | Path, frame: str = "tcp", z_offset: float = 0.25) -> SavedPath:
