@@ -400,7 +400,7 @@ class Bus:
                 return missing
             time.sleep(0.1)
 
-    def close(self, timeout: float = 3.0) -> None:
+    def close(self, timeout: float = 2.0) -> None:
         for item in reversed(self._closables):
             try:
                 item.undeclare()
@@ -409,26 +409,31 @@ class Bus:
         self._closables.clear()
         if self._alive_sub is not None:
             self._alive_sub.undeclare()
-        # Closing a Zenoh session has hung in some binding versions: bound the wait.
-        done = threading.Event()
-
-        def _close() -> None:
-            try:
-                if self._token is not None:
-                    self._token.undeclare()
-                self.session.close()
-            finally:
-                done.set()
-
-        threading.Thread(target=_close, daemon=True).start()
-        if not done.wait(timeout):
-            log.warning("zenoh session of %s did not close within %.1f s", self.service, timeout)
+        close_session(self.session, self._token, self.service, timeout)
 
     def __enter__(self) -> Bus:
         return self
 
     def __exit__(self, *exc: Any) -> None:
         self.close()
+
+
+def close_session(session: zenoh.Session, token: Any, who: str, timeout: float) -> None:
+    """Undeclare `token` and close `session`, waiting at most `timeout`: closing a Zenoh
+    session while its peers leave too has hung for seconds, and a stop must stay prompt."""
+    done = threading.Event()
+
+    def _close() -> None:
+        try:
+            if token is not None:
+                token.undeclare()
+            session.close()
+        finally:
+            done.set()
+
+    threading.Thread(target=_close, daemon=True).start()
+    if not done.wait(timeout):
+        log.warning("zenoh session of %s did not close within %.1f s", who, timeout)
 
 
 def run_router(config: Config, stop: threading.Event) -> None:
@@ -439,5 +444,4 @@ def run_router(config: Config, stop: threading.Event) -> None:
     try:
         stop.wait()
     finally:
-        token.undeclare()
-        session.close()
+        close_session(session, token, "router", 1.5)

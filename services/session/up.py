@@ -14,6 +14,7 @@ import os
 import re
 import shlex
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -221,12 +222,23 @@ class Stack:
             return 0.0
         t0 = time.monotonic()
         self.proc.send_signal(signal.SIGTERM)
-        try:
-            self.proc.wait(timeout)
-        except subprocess.TimeoutExpired:
+        # supervisord acts on signals and child exits only when its event loop wakes, at
+        # least once a second; a connection to its control socket wakes it at once.
+        while self.proc.poll() is None and time.monotonic() - t0 < timeout:
+            self._wake()
+            time.sleep(0.05)
+        if self.proc.poll() is None:
             os.killpg(self.proc.pid, signal.SIGKILL)
             self.proc.wait()
         return time.monotonic() - t0
+
+    def _wake(self) -> None:
+        try:
+            with socket.socket(socket.AF_UNIX) as control:
+                control.settimeout(0.2)
+                control.connect(str(self.run_dir / "supervisor.sock"))
+        except OSError:
+            pass  # not listening (yet, or any more): nothing to wake
 
 
 def bus_env_for(config: Config) -> dict[str, str]:
