@@ -18,7 +18,7 @@ from common import messages as m
 from common.keys import Keys
 from services.recorder.replay import RecordingReader, decode_recorded
 from services.recorder.samples import rgbd_frame, session_messages
-from services.recorder.writer import McapRecorder
+from services.recorder.writer import McapRecorder, RecorderError
 from tests.conftest import ROOT, start_service, stop_service, wait_until
 
 RERUN = ROOT / ".venv" / "bin" / "rerun"
@@ -242,6 +242,33 @@ def _fill(path: Path) -> int:
     return written
 
 
+def test_a_full_disk_at_any_point_loses_or_doubles_no_message(small_disk: Path):
+    """Whatever write the disk fills up at (the last chunk, the summary, the footer), each
+    message is either readable on disk or handed back as unwritten: never both, never
+    neither. Message sizes move the point of failure through the file's last page."""
+    for size in range(20, 1300, 40):
+        directory = small_disk / f"rec{size}"
+        rec = McapRecorder(directory, KEYS, compression="none", chunk_size=1 << 20)
+        sent = [str(i) for i in range(8)]
+        for i in sent:
+            rec.write(KEYS.session_status, m.SessionStatus(
+                request_id=i, state="running", step="x" * size).encode())
+            if i == "4":
+                rec.flush_if_due(force=True)  # messages 0-4 in a chunk on disk
+        _fill(small_disk / "ballast")  # the rest has only the last page's slack
+        unwritten: list[str] = []
+        try:
+            rec.close()
+        except RecorderError as exc:
+            unwritten = [m.SessionStatus.decode(p).request_id for _, p, _, _ in exc.unwritten]
+        on_disk = [decode_recorded(r).request_id for path in directory.glob("*.mcap")
+                   for r in RecordingReader(path)]
+        assert sorted(on_disk + unwritten) == sent, (size, on_disk, unwritten)
+        (small_disk / "ballast").unlink()
+        for path in directory.glob("*"):
+            path.unlink()
+
+
 def test_full_disk_is_reported_and_no_message_is_lost(make_bus, port: int, small_disk: Path):
     bus = make_bus("test-publisher")
     errors: list[m.ErrorReport] = []
@@ -262,7 +289,9 @@ def test_full_disk_is_reported_and_no_message_is_lost(make_bus, port: int, small
         filled = _fill(small_disk / "ballast")
         for seq in range(3):  # frames to a full disk: dropped, and counted
             frames.put(rgbd_frame(seq, width=640, height=480))
-        send("during", 20)
+        for i in range(20):  # 1 s of statuses while the disk is full
+            status.put(m.SessionStatus(request_id="s", state="running", step=f"during-{i}"))
+            time.sleep(0.05)
         assert wait_until(lambda: any("No space left" in e.reason for e in errors), 10), \
             stop_service(proc)
         assert proc.poll() is None and not bus.wait_for_services(["recorder"], timeout=2)
@@ -274,11 +303,16 @@ def test_full_disk_is_reported_and_no_message_is_lost(make_bus, port: int, small
         log = stop_service(proc)
     assert proc.returncode == 0, log
     print(f"filled {filled / 1e6:.1f} MB; recorder: {log.splitlines()[-1]}")
-    steps = set()
+    steps, during_ns = set(), []
     for path in sorted(directory.glob("*.mcap")):
         assert path.stat().st_size > 0, path  # no empty files left behind by the retries
-        steps |= {decode_recorded(r).step for r in RecordingReader(path)
-                  if r.message_type == "SessionStatus"}
+        for r in RecordingReader(path):
+            if r.message_type == "SessionStatus":
+                steps.add(decode_recorded(r).step)
+                if decode_recorded(r).step.startswith("during"):
+                    during_ns.append(r.log_time_ns)
+    # held in memory, each kept the time it arrived, not the time the disk came back
+    assert (max(during_ns) - min(during_ns)) / 1e9 > 0.8, during_ns
     expected = {f"{p}-{i}" for p, n in (("before", 10), ("during", 20), ("after", 5))
                 for i in range(n)}
     assert expected <= steps, sorted(expected - steps)

@@ -52,6 +52,7 @@ class RecorderService:
         self._backlog_bytes = 0
         self.lost = 0  # messages that never reached a file
         self._failing_since: float | None = None
+        self._closed = False  # after stop: a late message is counted lost, not a new file
         self._last_attempt = 0.0
         self._lock = threading.Lock()  # one writer at a time, so the backlog stays in order
 
@@ -70,6 +71,7 @@ class RecorderService:
         for sub in self._subs:
             sub.undeclare()
         with self._lock:
+            self._closed = True
             try:
                 self._write_all([])
                 self.recorder.close()
@@ -102,8 +104,11 @@ class RecorderService:
 
     def _record(self, item: tuple[str, bytes, Any]) -> None:
         key, payload, sample = item
-        message = (key, payload, sample_time_ns(sample))
+        message = (key, payload, sample_time_ns(sample), time.time_ns())
         with self._lock:
+            if self._closed:
+                self.lost += 1
+                return
             if (self._failing_since is not None
                     and time.monotonic() - self._last_attempt < RETRY_S):
                 self._hold([message])
@@ -134,9 +139,9 @@ class RecorderService:
         failure the backlog is everything not on disk, in order, and the error is raised."""
         pending, self._backlog, self._backlog_bytes = self._backlog + messages, [], 0
         skipped = []
-        for i, (key, payload, stamp) in enumerate(pending):
+        for i, (key, payload, stamp, received) in enumerate(pending):
             try:
-                if not self.recorder.write(key, payload, stamp):
+                if not self.recorder.write(key, payload, stamp, received):
                     skipped.append(key)
             except RecorderError as exc:
                 exc.unwritten += pending[i + 1:]

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import threading
 import time
 from dataclasses import dataclass, field
@@ -18,7 +19,7 @@ from datetime import datetime
 from pathlib import Path
 from typing import IO, Callable
 
-from mcap.writer import CompressionType, Writer
+from mcap.writer import CompressionType, IndexType, Writer
 
 from common import messages as m
 from common.config import RecorderConfig
@@ -32,8 +33,9 @@ COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
                "none": CompressionType.NONE}
 
 
-# One message as the recorder takes it: key, msgpack payload, publish time (ns) or None.
-Pending = tuple[str, bytes, "int | None"]
+# One message as the recorder takes it: key, msgpack payload, publish time (ns) or None,
+# and the time it was received (ns) or None, so a message held back keeps its own time.
+Pending = tuple[str, bytes, "int | None", "int | None"]
 
 
 class RecorderError(OSError):
@@ -98,6 +100,7 @@ class McapRecorder:
         self._unflushed: list[Pending] = []  # in the open chunk, not yet handed to the OS
         self._unflushed_bytes = 0
         self._on_disk = 0  # messages of the open file handed to the OS
+        self._last_log_ns = 0
         self._last_flush = time.monotonic()
 
     @classmethod
@@ -110,8 +113,10 @@ class McapRecorder:
     def current_path(self) -> Path | None:
         return self._file.path if self._file else None
 
-    def write(self, key: str, payload: bytes, publish_time_ns: int | None = None) -> bool:
-        """Record one payload; False when the key carries no surfpath message type.
+    def write(self, key: str, payload: bytes, publish_time_ns: int | None = None,
+              received_ns: int | None = None) -> bool:
+        """Record one payload; False when the key carries no surfpath message type. Its
+        log time is `received_ns` (default: now), never earlier than the last one's.
 
         Raises RecorderError, carrying the messages that did not reach the disk, when the
         file cannot be opened or written; the recorder then drops that file (deleting it if
@@ -121,7 +126,8 @@ class McapRecorder:
         if cls is None:
             self.stats.skipped_keys.add(key)
             return False
-        message = (key, payload, publish_time_ns)
+        message = (key, payload, publish_time_ns, received_ns)
+        queued = False
         with self._lock:
             try:
                 if self._writer is not None and self._age_due():
@@ -130,11 +136,13 @@ class McapRecorder:
                     self._open()
                 channel = self._channel(key, cls)
                 self._unflushed.append(message)
+                queued = True
                 self._unflushed_bytes += len(payload)
                 self.stats.messages += 1
                 self.stats.payload_bytes += len(payload)
-                # Log time is taken under the lock so the file is in log-time order.
-                log_time = self._clock_ns()
+                # Kept in order under the lock, so the file is in log-time order.
+                log_time = self._last_log_ns = max(received_ns or self._clock_ns(),
+                                                   self._last_log_ns)
                 seq = self._sequence[key] = self._sequence.get(key, 0) + 1
                 self._writer.add_message(channel, log_time=log_time, data=payload,
                                          publish_time=publish_time_ns or log_time, sequence=seq)
@@ -144,8 +152,8 @@ class McapRecorder:
                 if self._stream.tell() + self._unflushed_bytes >= self.rotate_bytes:
                     self._finish()
             except OSError as exc:
-                if not self._unflushed or self._unflushed[-1] is not message:
-                    self._unflushed.append(message)  # it failed before reaching the chunk
+                if not queued:  # it failed before reaching the chunk
+                    self._unflushed.append(message)
                     self.stats.messages += 1
                     self.stats.payload_bytes += len(payload)
                 raise self._failed("cannot write recording", exc) from exc
@@ -180,7 +188,11 @@ class McapRecorder:
             n += 1
         stream = open(path, "xb")
         # Chunks are closed here (by size or age), so the open chunk's size is known.
-        writer = Writer(stream, chunk_size=1 << 62, compression=COMPRESSION[self.compression])
+        # No message-index records after each chunk: a flush then ends with its chunk, so
+        # after a failed write the file's size tells whether the chunk is on disk. Chunk
+        # indexes in the summary still let readers seek by time.
+        writer = Writer(stream, chunk_size=1 << 62, compression=COMPRESSION[self.compression],
+                        index_types=IndexType.ALL & ~IndexType.MESSAGE)
         writer.start(profile=PROFILE, library=LIBRARY)
         self._stream, self._writer, self._file = stream, writer, FileStats(path)
         self._schemas.clear()
@@ -210,11 +222,20 @@ class McapRecorder:
         if (force or self._unflushed_bytes >= self.chunk_size
                 or time.monotonic() - self._last_flush >= self.flush_interval_s):
             self._writer.flush()
-            self._stream.flush()  # the chunk is the OS's now: a full disk shows here
-            self._on_disk += len(self._unflushed)
-            self._unflushed.clear()
-            self._unflushed_bytes = 0
+            end = self._stream.tell()
+            try:
+                self._stream.flush()  # the chunk is the OS's now: a full disk shows here
+            except OSError:
+                if os.fstat(self._stream.fileno()).st_size >= end:
+                    self._chunk_on_disk()  # all of the chunk made it before the error
+                raise
+            self._chunk_on_disk()
             self._last_flush = time.monotonic()
+
+    def _chunk_on_disk(self) -> None:
+        self._on_disk += len(self._unflushed)
+        self._unflushed.clear()
+        self._unflushed_bytes = 0
 
     def _age_due(self) -> bool:
         return self.rotate_s > 0 and time.monotonic() - self._file.opened_monotonic >= self.rotate_s
@@ -222,6 +243,9 @@ class McapRecorder:
     def _finish(self) -> None:
         if self._writer is None:
             return
+        # The last chunk first, on its own: if the summary then fails, that chunk is known
+        # to be on disk and is not handed back as unwritten (which would record it twice).
+        self._flush_if_due(force=True)
         self._writer.finish()
         self._stream.flush()
         self._stream.close()
@@ -237,7 +261,7 @@ class McapRecorder:
         stays full does not fill the folder with empty files."""
         error = RecorderError(f"{what} in {self.directory}: {exc}", self._unflushed)
         self.stats.messages -= len(self._unflushed)
-        self.stats.payload_bytes -= sum(len(p) for _, p, _ in self._unflushed)
+        self.stats.payload_bytes -= sum(len(pending[1]) for pending in self._unflushed)
         path = self._file.path if self._file and not self._on_disk else None
         if self._stream is not None:
             try:
