@@ -21,7 +21,7 @@ from scipy.spatial.transform import Rotation
 from common.config import load_config
 from common.geometry import matrix_to_pose7
 from common.robot import CAMERA_FRAME, joint_limits
-from services.motion.collision import OBSTACLE_MARGIN_M, SEGMENT_STEP_RAD, CollisionChecker
+from services.motion.collision import SEGMENT_STEP_RAD, CollisionChecker
 from services.motion.ik import IkSettings, IkSolver
 from services.motion.samples import wave_sheet_path
 
@@ -97,24 +97,22 @@ def _move_checks(checker: CollisionChecker, q: np.ndarray) -> dict:
     """The moves between consecutive targets: swept checks against checks every
     SEGMENT_STEP_RAD on a joint only (the baseline, which a thin object can slip past)."""
     moves = list(zip(q[:-1], q[1:]))
+    before = checker.checks
     t0 = time.perf_counter()
     for a, b in moves:
         checker.segment_reason(a, b)
     swept_s = time.perf_counter() - t0
-    counts = [max(int(np.ceil(np.abs(b - a).max() / SEGMENT_STEP_RAD)),
-                  int(np.ceil(checker.sweep_m(a, b) / (2 * OBSTACLE_MARGIN_M)))) - 1
-              for a, b in moves]
+    swept = checker.checks - before
+    before = checker.checks
     t0 = time.perf_counter()
-    baseline = 0
     for a, b in moves:
         n = int(np.ceil(np.abs(b - a).max() / SEGMENT_STEP_RAD))
         checker.check_many(a + (np.arange(1, n) / n)[:, None] * (b - a))
-        baseline += max(n - 1, 0)
     joint_step_s = time.perf_counter() - t0
     return {"moves": len(moves), "swept_ms_per_move": swept_s / len(moves) * 1e3,
             "joint_step_only_ms_per_move": joint_step_s / len(moves) * 1e3,
-            "configs_per_move_swept": float(np.mean(counts)),
-            "configs_per_move_joint_step_only": baseline / len(moves)}
+            "configs_per_move_swept": swept / len(moves),
+            "configs_per_move_joint_step_only": (checker.checks - before) / len(moves)}
 
 
 def main() -> int:

@@ -349,12 +349,27 @@ def test_a_move_is_swept_so_a_thin_pin_cannot_slip_between_checks() -> None:
     assert moved.max() <= clear.sweep_m(q0, q1)
     assert clear.sweep_m(q0, q1) < 2.5 * moved.max()  # conservative, not wildly so
 
-    # A 2 mm pin where the fingertip passes half way. With joint steps of 1 rad alone
+    # A 2 mm pin where the fingertip passes, 30 % along. With joint steps of 1 rad alone
     # nothing between the ends would be checked; the sweep finds it all the same.
     fingertip = clear.geom.getGeometryId("panda_leftfinger_2")
-    corners((q0 + q1) / 2)
+    corners(q0 + 0.3 * (q1 - q0))
     pin_mesh = o3d.geometry.TriangleMesh.create_box(0.002, 0.002, 0.01)
     pin_mesh.translate(clear.geom_data.oMg[fingertip].translation - [0.001, 0.001, 0.005])
     checker = CollisionChecker(obstacles_from_meshes([pin_mesh], prefix="pin"))
     assert checker.reason(q0) == "" and checker.reason(q1) == ""
     assert "pin0" in checker.segment_reason(q0, q1, step_rad=1.0)
+
+
+def test_an_arm_resting_close_to_the_scene_can_move_away() -> None:
+    from services.motion.collision import CollisionChecker, load_scene_obstacles
+
+    config = load_config(env={})
+    poses = {name: np.array(p.joints) for name, p in config.start_poses.items()}
+    bench = CollisionChecker(load_scene_obstacles("bench"))
+    clearance, _ = bench._clearance(poses["front_low"])
+    assert 0 < clearance < 0.01  # link 7 rests a few mm above the bench
+    assert bench.reason(poses["front_low"]) == ""
+    assert bench.segment_reason(poses["front_low"], poses["down_med"]) == ""
+    # ... but not through it: the straight move to front_med goes through the bench
+    assert "touches scene object 'bench'" in bench.segment_reason(poses["front_low"],
+                                                                 poses["front_med"])

@@ -7,9 +7,9 @@ Scene objects are world-fixed geometry: "object" and "distractor" meshes as BVH 
 flat "ground" meshes as a slab below their surface, so a link under the floor counts too.
 The base link stands on the ground and is not checked against it.
 
-Moves between configurations are swept, not merely sampled: no point of the arm is
-farther than `OBSTACLE_MARGIN_M` from a checked configuration, and contact with the scene
-is counted within that margin, so a scene object cannot slip between two checks.
+Moves between configurations are swept, not merely sampled (`segment_reason`): every
+configuration of a move lies within the proven clearance of a checked one, so a scene
+object cannot slip between two checks.
 """
 
 from __future__ import annotations
@@ -42,9 +42,10 @@ _SLAB_M = 1.0
 _FINGER_OPENING = 0.04
 # Joint-space spacing of the configurations checked along a move, for self-collisions.
 SEGMENT_STEP_RAD = 0.05
-# Scene contact counts within this distance; along a move the checked configurations lie
-# so close that no point of the arm moves more than twice this between two of them.
+# Along a move, configurations are checked for this clearance from the scene first (and
+# halves of it near the scene); closer than MIN_CLEARANCE_M on a move counts as contact.
 OBSTACLE_MARGIN_M = 0.01
+MIN_CLEARANCE_M = 0.001
 
 
 @dataclass(frozen=True)
@@ -116,9 +117,10 @@ class CollisionChecker:
         self.data = self.model.createData()
         self.geom_data = pin.GeometryData(self.geom)
         self.pairs = len(self.geom.collisionPairs)
-        for k, pair in enumerate(self.geom.collisionPairs):
-            if self._link(pair.second).startswith("obstacle:"):
-                self.geom_data.collisionRequests[k].security_margin = OBSTACLE_MARGIN_M
+        self._obstacle_pairs = [k for k, pair in enumerate(self.geom.collisionPairs)
+                                if self._link(pair.second).startswith("obstacle:")]
+        self._margin = 0.0
+        self.checks = 0  # configurations checked so far, for benchmarks
         self.reach = self._reach()
         log.debug("collision model: %d geometries, %d pairs, %d obstacles in %.0f ms",
                   len(self.geom.geometryObjects), self.pairs, len(self.obstacles),
@@ -198,9 +200,13 @@ class CollisionChecker:
         obj = pin.GeometryObject(f"obstacle:{obstacle.name}", 0, 0, placement, shape)
         return self.geom.addGeometryObject(obj)
 
-    def collisions(self, q: np.ndarray, first_only: bool = True) -> list[tuple[str, str]]:
-        """Colliding (body, body) pairs at arm configuration q; obstacles as "obstacle:NAME"."""
+    def collisions(self, q: np.ndarray, first_only: bool = True,
+                   margin: float = 0.0) -> list[tuple[str, str]]:
+        """Colliding (body, body) pairs at arm configuration q; obstacles as "obstacle:NAME".
+        With `margin`, a body closer than that to the scene counts as touching it."""
         pin = self._pin
+        self._set_margin(margin)
+        self.checks += 1
         full = self._q.copy()
         full[self._arm_index] = q
         pin.computeCollisions(self.model, self.data, self.geom, self.geom_data, full, first_only)
@@ -213,33 +219,69 @@ class CollisionChecker:
                     break
         return out
 
-    def reason(self, q: np.ndarray) -> str:
+    def _set_margin(self, margin: float) -> None:
+        if margin != self._margin:
+            for k in self._obstacle_pairs:
+                self.geom_data.collisionRequests[k].security_margin = margin
+            self._margin = margin
+
+    def reason(self, q: np.ndarray, margin: float = 0.0) -> str:
         """"" when q is collision-free, else which links / which object collide."""
-        hits = self.collisions(q)
+        hits = self.collisions(q, margin=margin)
         if not hits:
             return ""
         a, b = hits[0]
         if b.startswith("obstacle:"):
             name = b.split(":", 1)[1]
             role = next((o.role for o in self.obstacles if o.name == name), "object")
-            return f"collision: {a} touches scene {role} '{name}'"
+            near = f"comes within {margin * 1e3:.1f} mm of" if margin else "touches"
+            return f"collision: {a} {near} scene {role} '{name}'"
         return f"self-collision: {a} touches {b}"
 
     def check_many(self, Q: np.ndarray) -> list[str]:
         return [self.reason(q) for q in np.asarray(Q, dtype=float)]
 
+    def _clearance(self, q: np.ndarray) -> tuple[float, str]:
+        """The largest of OBSTACLE_MARGIN_M, half of it, a quarter ... (not below
+        MIN_CLEARANCE_M) that q keeps from the scene, with no self-collision; (0, why)
+        when there is none."""
+        margin = OBSTACLE_MARGIN_M
+        while True:
+            reason = self.reason(q, margin)
+            if not reason:
+                return margin, ""
+            if reason.startswith("self-collision"):
+                return 0.0, reason
+            if margin / 2 < MIN_CLEARANCE_M:
+                return 0.0, self.reason(q) or reason  # touching, or merely that close
+            margin /= 2
+
     def segment_reason(self, q0: np.ndarray, q1: np.ndarray,
                        step_rad: float = SEGMENT_STEP_RAD) -> str:
-        """"" when the straight joint-space move q0 -> q1 is collision-free (its ends are
-        the caller's to check). Checked configurations are no more than `step_rad` apart
-        on any joint, and so close that no point of the arm moves more than twice
-        OBSTACLE_MARGIN_M between two: every point of the sweep is within the margin of
-        a checked one, so the whole sweep stays clear of the scene."""
+        """"" when the whole straight joint-space move q0 -> q1 is collision-free.
+
+        Swept, by bisection: a configuration that keeps a clearance c from the scene
+        clears every configuration within c of it in `sweep_m`, so an interval whose
+        ends keep c_a and c_b is clear once its sweep is at most c_a + c_b (and, for
+        self-collisions, its joint change at most `step_rad`); otherwise its midpoint is
+        checked and both halves in turn. Clearances are OBSTACLE_MARGIN_M halved as
+        needed, so a move may pass close to the scene; closer than MIN_CLEARANCE_M, or
+        starting or ending that close, counts as a collision."""
         q0, q1 = np.asarray(q0, dtype=float), np.asarray(q1, dtype=float)
-        count = max(int(np.ceil(np.abs(q1 - q0).max() / step_rad)),
-                    int(np.ceil(self.sweep_m(q0, q1) / (2 * OBSTACLE_MARGIN_M))))
-        for f in np.arange(1, count) / max(count, 1):
-            reason = self.reason(q0 + f * (q1 - q0))
-            if reason:
-                return f"{reason} on the way ({f:.0%} of the move)"
+        ends = []
+        for name, q in (("start", q0), ("end", q1)):
+            clearance, reason = self._clearance(q)
+            if not clearance:
+                return f"{reason} at the {name} of the move"
+            ends.append(clearance)
+        stack = [(0.0, 1.0, q0, q1, ends[0], ends[1])]
+        while stack:
+            fa, fb, a, b, ca, cb = stack.pop()
+            if self.sweep_m(a, b) <= ca + cb and np.abs(b - a).max() <= step_rad:
+                continue
+            fc, c = (fa + fb) / 2, (a + b) / 2
+            cc, reason = self._clearance(c)
+            if not cc:
+                return f"{reason} on the way ({fc:.0%} of the move)"
+            stack += [(fc, fb, c, b, cc, cb), (fa, fc, a, c, ca, cc)]  # left half first
         return ""
