@@ -14,8 +14,10 @@ from __future__ import annotations
 import collections
 import json
 import logging
+import os
 import threading
 import time
+import uuid
 from dataclasses import dataclass
 from typing import Any, Callable, Iterable, TypeVar
 
@@ -79,7 +81,7 @@ def data_keys(prefix: str) -> list[str]:
 
     guarded = set(command_keys(prefix))
     keys = [f"{prefix}/{pattern}" for pattern, _ in KEY_TYPES]
-    keys += [f"{prefix}/camera/*/frames", f"{prefix}/alive/*", f"{prefix}/bench/**"]
+    keys += [f"{prefix}/camera/*/frames", f"{prefix}/alive/**", f"{prefix}/bench/**"]
     return [k for k in keys if k not in guarded]
 
 
@@ -283,15 +285,16 @@ class Bus:
         self._error_pub = Publisher(self, self.keys.error, m.ErrorReport, stream=False)
         self._token: Any = None
         self.errors_reported = 0
-        self._alive: set[str] | None = None
-        self._alive_changes: dict[str, int] = {}
+        self.instance = f"{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        self._alive: dict[str, set[str]] | None = None  # service -> its live instances
         self._alive_lock = threading.Lock()
         self._alive_sub: Any = None
 
     def announce(self) -> None:
         """Declare this service alive (its liveliness token); call once it is ready."""
         if self._token is None:
-            self._token = self.session.liveliness().declare_token(self.keys.alive(self.service))
+            self._token = self.session.liveliness().declare_token(
+                self.keys.alive(self.service, self.instance))
 
     def publisher(self, key: str, cls: type[m.Message], stream: bool = False) -> Publisher:
         pub = Publisher(self, key, cls, stream)
@@ -358,36 +361,36 @@ class Bus:
         if self._alive_sub is not None:
             return
         with self._alive_lock:
-            self._alive = set()
+            self._alive = {}
 
         def on_token(sample: zenoh.Sample) -> None:
-            name = str(sample.key_expr).rsplit("/", 1)[-1]
+            service, instance = str(sample.key_expr).rsplit("/", 2)[-2:]
             with self._alive_lock:
-                self._alive_changes[name] = self._alive_changes.get(name, 0) + 1
+                instances = self._alive.setdefault(service, set())
                 if sample.kind == zenoh.SampleKind.DELETE:
-                    self._alive.discard(name)
+                    instances.discard(instance)
                 else:
-                    self._alive.add(name)
+                    instances.add(instance)
 
         self._alive_sub = self.session.liveliness().declare_subscriber(
-            self.keys.alive("*"), on_token, history=True)
+            self.keys.alive(), on_token, history=True)
 
-    def alive_changes(self, service: str) -> int:
-        """How often `service`'s token came or went: a change between two looks at
-        `alive_services` is a restart even when both looks saw it alive."""
+    def alive_instances(self, service: str) -> frozenset[str]:
+        """The live processes of `service`: one that is not among those seen before has
+        been (re)started since, even if no look in between saw the service gone."""
         if self._alive is None:
-            raise BusError(f"{self.service}: alive_changes needs track_alive() first")
+            raise BusError(f"{self.service}: alive_instances needs track_alive() first")
         with self._alive_lock:
-            return self._alive_changes.get(service, 0)
+            return frozenset(self._alive.get(service, ()))
 
     def alive_services(self, timeout: float = 1.0) -> set[str]:
         if self._alive is not None:
             with self._alive_lock:
-                return set(self._alive)
+                return {name for name, instances in self._alive.items() if instances}
         names = set()
-        for reply in self.session.liveliness().get(self.keys.alive("*"), timeout=timeout):
+        for reply in self.session.liveliness().get(self.keys.alive(), timeout=timeout):
             if reply.ok is not None:
-                names.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+                names.add(str(reply.ok.key_expr).rsplit("/", 2)[-2])
         return names
 
     def wait_for_services(self, services: Iterable[str], timeout: float = 30.0) -> set[str]:
@@ -439,7 +442,8 @@ def close_session(session: zenoh.Session, token: Any, who: str, timeout: float) 
 def run_router(config: Config, stop: threading.Event) -> None:
     """Hold a Zenoh router session where the services meet, until `stop` is set."""
     session = zenoh.open(zenoh_config(config.bus, role="router"))
-    token = session.liveliness().declare_token(Keys(config.bus.prefix).alive("router"))
+    token = session.liveliness().declare_token(
+        Keys(config.bus.prefix).alive("router", f"{os.getpid()}-{uuid.uuid4().hex[:8]}"))
     log.info("bus router listening on %s", ", ".join(config.bus.router_listen))
     try:
         stop.wait()

@@ -20,7 +20,7 @@
 | session/command                 | SessionCommand    | CLI             | command          |
 | session/status                  | SessionStatus     | session         | result           |
 | error                           | ErrorReport       | any service     | report           |
-| alive/<service>                 | liveliness token  | every service   | liveliness       |
+| alive/<service>/<instance>      | liveliness token  | every service   | liveliness       |
 """
 
 from __future__ import annotations
@@ -130,8 +130,10 @@ class Keys:
     def error(self) -> str:
         return self._k("error")
 
-    def alive(self, service: str = "*") -> str:
-        return self._k("alive", service)
+    def alive(self, service: str = "*", instance: str = "*") -> str:
+        """A service process's token; `instance` tells a restarted process from the one
+        before it, and from the same one re-announced after a router restart."""
+        return self._k("alive", service, instance)
 
     @property
     def everything(self) -> str:

@@ -111,21 +111,21 @@ def test_liveliness_lists_services(make_bus):
     assert a.wait_for_services({"nonexistent"}, timeout=0.3) == {"nonexistent"}
 
 
-def test_a_restart_between_two_looks_is_counted(make_bus, router):
+def test_a_restart_between_two_looks_is_a_new_instance(make_bus, router):
     watcher = make_bus("session")
     with pytest.raises(BusError, match="track_alive"):
-        watcher.alive_changes("motion")
+        watcher.alive_instances("motion")
     watcher.track_alive()
     first = Bus(router, "motion")
     first.announce()
-    assert wait_until(lambda: "motion" in watcher.alive_services(), 5)
-    before = watcher.alive_changes("motion")
+    assert wait_until(lambda: watcher.alive_instances("motion") == {first.instance}, 5)
     first.close()
     second = Bus(router, "motion")  # back before anyone looked again
     second.announce()
     try:
-        assert wait_until(lambda: watcher.alive_changes("motion") >= before + 2, 5)
-        assert "motion" in watcher.alive_services()
+        assert wait_until(lambda: watcher.alive_instances("motion") == {second.instance}, 5)
+        assert second.instance != first.instance and "motion" in watcher.alive_services()
+        assert "motion" in second.alive_services()  # the liveliness query agrees
     finally:
         second.close()
 
