@@ -46,6 +46,13 @@ class RecordedMessage:
     message_type: str  # from the channel metadata; "" when the channel has none
 
 
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+class RecordingError(ValueError):
+    """A file that is not an MCAP recording."""
+
+
 class RecordingReader:
     """Iterates the messages of an MCAP file in file order (the recorder's log-time order).
 
@@ -57,6 +64,9 @@ class RecordingReader:
         self.path = Path(path)
         if not self.path.is_file():
             raise FileNotFoundError(f"recording {self.path} does not exist")
+        with open(self.path, "rb") as f:
+            if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+                raise RecordingError(f"{self.path} is not an MCAP file")
         self._patterns = [zenoh.KeyExpr(t) for t in topics] if topics else None
         self.truncated = False
         self.truncation_reason = ""
@@ -195,7 +205,7 @@ def _sleep_until(due: float, stop: threading.Event) -> None:
         time.sleep(0)  # yields the GIL to the session's threads while spinning
 
 
-@command("surfpath replay")
+@command("surfpath replay", (RecordingError,))
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="surfpath replay", description=__doc__)
     parser.add_argument("file", type=Path, help="MCAP recording")

@@ -24,7 +24,7 @@ from common.config import Config, add_config_args, config_from_args
 from common.keys import Keys
 from common.log import setup_logging
 from common.service import service_main
-from services.recorder.replay import RecordingReader, decode_recorded
+from services.recorder.replay import RecordingError, RecordingReader, decode_recorded
 from services.viewer.scene import Scene, blueprint
 
 log = logging.getLogger(__name__)
@@ -122,7 +122,7 @@ def view_file(path: Path, rec: rr.RecordingStream, scene: Scene, keys: Keys) -> 
     return counts
 
 
-@command("surfpath view")
+@command("surfpath view", (RecordingError,))
 def view_main(argv: list[str] | None = None) -> int:
     """`surfpath view [FILE.mcap]`: a recording without the bus, or the live bus."""
     argv = sys.argv[1:] if argv is None else list(argv)
@@ -134,7 +134,7 @@ def view_main(argv: list[str] | None = None) -> int:
     if args.file is None:
         return main(argv)
     setup_logging("view")
-    existing_file(args.file)
+    RecordingReader(existing_file(args.file))  # an MCAP file, before a viewer opens
     config = config_from_args(args)
     keys = Keys(config.bus.prefix)
     rec, scene = _setup(args, keys)
