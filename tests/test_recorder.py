@@ -245,28 +245,39 @@ def _fill(path: Path) -> int:
 def test_a_full_disk_at_any_point_loses_or_doubles_no_message(small_disk: Path):
     """Whatever write the disk fills up at (the last chunk, the summary, the footer), each
     message is either readable on disk or handed back as unwritten: never both, never
-    neither. Message sizes move the point of failure through the file's last page."""
+    neither; written again once there is room, each keeps its own time. Message sizes
+    move the point of failure through the file's last page."""
+    failed = 0
     for size in range(20, 1300, 40):
         directory = small_disk / f"rec{size}"
         rec = McapRecorder(directory, KEYS, compression="none", chunk_size=1 << 20)
-        sent = [str(i) for i in range(8)]
-        for i in sent:
+        arrived = {str(i): (i + 1) * 1_000_000_000 for i in range(8)}
+        for i, t in arrived.items():
             rec.write(KEYS.session_status, m.SessionStatus(
-                request_id=i, state="running", step="x" * size).encode())
+                request_id=i, state="running", step="x" * size).encode(), received_ns=t)
             if i == "4":
                 rec.flush_if_due(force=True)  # messages 0-4 in a chunk on disk
         _fill(small_disk / "ballast")  # the rest has only the last page's slack
-        unwritten: list[str] = []
+        unwritten = []
         try:
             rec.close()
         except RecorderError as exc:
-            unwritten = [m.SessionStatus.decode(p).request_id for _, p, _, _ in exc.unwritten]
+            unwritten = exc.unwritten
+            failed += 1
         on_disk = [decode_recorded(r).request_id for path in directory.glob("*.mcap")
                    for r in RecordingReader(path)]
-        assert sorted(on_disk + unwritten) == sent, (size, on_disk, unwritten)
+        handed_back = [m.SessionStatus.decode(p).request_id for _, p, _, _ in unwritten]
+        assert sorted(on_disk + handed_back) == sorted(arrived), (size, on_disk, handed_back)
         (small_disk / "ballast").unlink()
+        for message in unwritten:
+            rec.write(*message)
+        rec.close()
+        times = {decode_recorded(r).request_id: r.log_time_ns
+                 for path in directory.glob("*.mcap") for r in RecordingReader(path)}
+        assert times == arrived, size
         for path in directory.glob("*"):
             path.unlink()
+    assert failed > 10  # the disk did fill up, at many points
 
 
 def test_full_disk_is_reported_and_no_message_is_lost(make_bus, port: int, small_disk: Path):

@@ -11,13 +11,12 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import threading
 import time
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
-from typing import IO, Callable
+from typing import Callable
 
 from mcap.writer import CompressionType, IndexType, Writer
 
@@ -53,6 +52,42 @@ def schema_bytes(cls: type[m.Message]) -> bytes:
 
 def schema_name(cls: type[m.Message]) -> str:
     return f"surfpath.{cls.TYPE}"
+
+
+class _FileOut:
+    """The recording file as the MCAP writer sees it. Bytes wait here until `commit`
+    writes them (the writer's own flushes write nothing), so after an error it is known
+    exactly what reached the disk."""
+
+    def __init__(self, path: Path):
+        self.file = open(path, "xb", buffering=0)
+        self.pending = bytearray()
+        self.written = 0
+
+    def write(self, data: bytes) -> int:
+        self.pending += data
+        return len(data)
+
+    def tell(self) -> int:
+        return self.written + len(self.pending)
+
+    def flush(self) -> None:
+        """The MCAP writer's flush: `commit` is ours to call."""
+
+    def commit(self) -> None:
+        """Write what is pending; raises OSError, keeping what did not reach the disk."""
+        view = memoryview(self.pending)
+        done = 0
+        try:
+            while done < len(view):
+                done += self.file.write(view[done:])
+        finally:
+            view.release()
+            del self.pending[:done]
+            self.written += done
+
+    def close(self) -> None:
+        self.file.close()
 
 
 @dataclass
@@ -91,7 +126,7 @@ class McapRecorder:
         self.stats = RecorderStats()
         self._clock_ns = clock_ns
         self._lock = threading.Lock()
-        self._stream: IO[bytes] | None = None
+        self._stream: _FileOut | None = None
         self._writer: Writer | None = None
         self._file: FileStats | None = None
         self._schemas: dict[str, int] = {}
@@ -101,6 +136,7 @@ class McapRecorder:
         self._unflushed_bytes = 0
         self._on_disk = 0  # messages of the open file handed to the OS
         self._last_log_ns = 0
+        self._disk_log_ns = 0  # log time of the last message that reached the disk
         self._last_flush = time.monotonic()
 
     @classmethod
@@ -186,11 +222,11 @@ class McapRecorder:
         while path.exists():
             path = self.directory / f"surfpath-{stamp}-{n}.mcap"
             n += 1
-        stream = open(path, "xb")
+        stream = _FileOut(path)
         # Chunks are closed here (by size or age), so the open chunk's size is known.
-        # No message-index records after each chunk: a flush then ends with its chunk, so
-        # after a failed write the file's size tells whether the chunk is on disk. Chunk
-        # indexes in the summary still let readers seek by time.
+        # No message-index records after each chunk: a commit then ends with its chunk, so
+        # a failed commit means an incomplete chunk. Chunk indexes in the summary still
+        # let readers seek by time.
         writer = Writer(stream, chunk_size=1 << 62, compression=COMPRESSION[self.compression],
                         index_types=IndexType.ALL & ~IndexType.MESSAGE)
         writer.start(profile=PROFILE, library=LIBRARY)
@@ -221,18 +257,13 @@ class McapRecorder:
             return
         if (force or self._unflushed_bytes >= self.chunk_size
                 or time.monotonic() - self._last_flush >= self.flush_interval_s):
-            self._writer.flush()
-            end = self._stream.tell()
-            try:
-                self._stream.flush()  # the chunk is the OS's now: a full disk shows here
-            except OSError:
-                if os.fstat(self._stream.fileno()).st_size >= end:
-                    self._chunk_on_disk()  # all of the chunk made it before the error
-                raise
+            self._writer.flush()  # the chunk, into the pending bytes
+            self._stream.commit()  # to the OS: a full disk shows here
             self._chunk_on_disk()
             self._last_flush = time.monotonic()
 
     def _chunk_on_disk(self) -> None:
+        self._disk_log_ns = self._last_log_ns
         self._on_disk += len(self._unflushed)
         self._unflushed.clear()
         self._unflushed_bytes = 0
@@ -247,7 +278,7 @@ class McapRecorder:
         # to be on disk and is not handed back as unwritten (which would record it twice).
         self._flush_if_due(force=True)
         self._writer.finish()
-        self._stream.flush()
+        self._stream.commit()
         self._stream.close()
         log.info("closed %s: %d messages, %.1f MB of payload", self._file.path,
                  self._file.messages, self._file.payload_bytes / 1e6)
@@ -260,6 +291,7 @@ class McapRecorder:
         readable as a truncated file; a file that got nothing is deleted, so a disk that
         stays full does not fill the folder with empty files."""
         error = RecorderError(f"{what} in {self.directory}: {exc}", self._unflushed)
+        self._last_log_ns = self._disk_log_ns  # handed back, they keep their own times
         self.stats.messages -= len(self._unflushed)
         self.stats.payload_bytes -= sum(len(pending[1]) for pending in self._unflushed)
         path = self._file.path if self._file and not self._on_disk else None
