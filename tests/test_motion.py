@@ -373,3 +373,41 @@ def test_an_arm_resting_close_to_the_scene_can_move_away() -> None:
     # ... but not through it: the straight move to front_med goes through the bench
     assert "touches scene object 'bench'" in bench.segment_reason(poses["front_low"],
                                                                  poses["front_med"])
+
+
+def test_targets_and_moves_share_one_clearance_floor() -> None:
+    import open3d as o3d
+    import pinocchio as pin
+
+    from services.motion.collision import (MIN_CLEARANCE_M, CollisionChecker,
+                                           obstacles_from_meshes)
+    from services.motion.ik import IkSolver
+
+    config = load_config(env={})
+    q = np.array(config.start_poses["front_med"].joints)
+    clear = CollisionChecker([])
+    full = clear._q.copy()
+    full[clear._arm_index] = q
+    pin.framesForwardKinematics(clear.model, clear.data, full)
+    pin.updateGeometryPlacements(clear.model, clear.data, clear.geom, clear.geom_data)
+    pad = clear.geom.getGeometryId("panda_leftfinger_2")
+    placement = clear.geom_data.oMg[pad]
+    half = clear.geom.geometryObjects[pad].geometry.halfSide
+    below = placement.rotation[:, int(np.argmax(np.abs(placement.rotation[2])))]
+    below = below if below[2] < 0 else -below  # the pad's face that looks down
+    k = int(np.argmax(np.abs(placement.rotation.T @ below)))
+    away = q + np.array([0.0, 0.1, 0, 0, 0, 0, 0])  # the shoulder lifts the pad 36 mm
+    tcp = IkSolver().model
+    assert tcp.fk(away, "panda_hand_tcp")[2, 3] - tcp.fk(q, "panda_hand_tcp")[2, 3] > 0.03
+    for gap, near in ((0.2 * MIN_CLEARANCE_M, True), (3 * MIN_CLEARANCE_M, False)):
+        # a 1 mm cube `gap` under the pad's lower face (its centre 0.5 mm further down)
+        centre = placement.translation + below * (half[k] + gap + 0.0005)
+        cube = o3d.geometry.TriangleMesh.create_box(0.001, 0.001, 0.001)
+        cube.translate(centre - 0.0005)
+        checker = CollisionChecker(obstacles_from_meshes([cube], prefix="cube"))
+        at_target, on_move = checker.reason(q), checker.segment_reason(q, away)
+        if near:  # too close for a target, and so for the move that starts there
+            assert "comes within 1.0 mm of scene object 'cube0'" in at_target
+            assert "cube0" in on_move
+        else:  # a valid target is a valid start: the arm can leave it
+            assert at_target == "" and on_move == "", (at_target, on_move)

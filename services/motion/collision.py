@@ -42,10 +42,11 @@ _SLAB_M = 1.0
 _FINGER_OPENING = 0.04
 # Joint-space spacing of the configurations checked along a move, for self-collisions.
 SEGMENT_STEP_RAD = 0.05
-# Along a move, configurations are checked for this clearance from the scene first (and
-# halves of it near the scene); closer than MIN_CLEARANCE_M on a move counts as contact.
-OBSTACLE_MARGIN_M = 0.01
+# Along a move, configurations are checked for this clearance from the scene first, then
+# halves of it near the scene, down to MIN_CLEARANCE_M: closer than that counts as
+# contact, for a target as for a move.
 MIN_CLEARANCE_M = 0.001
+OBSTACLE_MARGIN_M = 8 * MIN_CLEARANCE_M
 
 
 @dataclass(frozen=True)
@@ -225,8 +226,9 @@ class CollisionChecker:
                 self.geom_data.collisionRequests[k].security_margin = margin
             self._margin = margin
 
-    def reason(self, q: np.ndarray, margin: float = 0.0) -> str:
-        """"" when q is collision-free, else which links / which object collide."""
+    def reason(self, q: np.ndarray, margin: float = MIN_CLEARANCE_M) -> str:
+        """"" when q is collision-free and at least `margin` from the scene, else which
+        links / which object collide."""
         hits = self.collisions(q, margin=margin)
         if not hits:
             return ""
@@ -234,7 +236,8 @@ class CollisionChecker:
         if b.startswith("obstacle:"):
             name = b.split(":", 1)[1]
             role = next((o.role for o in self.obstacles if o.name == name), "object")
-            near = f"comes within {margin * 1e3:.1f} mm of" if margin else "touches"
+            touching = not margin or self.collisions(q, margin=0.0)
+            near = "touches" if touching else f"comes within {margin * 1e3:.1f} mm of"
             return f"collision: {a} {near} scene {role} '{name}'"
         return f"self-collision: {a} touches {b}"
 
@@ -252,8 +255,8 @@ class CollisionChecker:
                 return margin, ""
             if reason.startswith("self-collision"):
                 return 0.0, reason
-            if margin / 2 < MIN_CLEARANCE_M:
-                return 0.0, self.reason(q) or reason  # touching, or merely that close
+            if margin <= MIN_CLEARANCE_M:
+                return 0.0, self.reason(q, margin=0.0) or reason  # touching, or that close
             margin /= 2
 
     def segment_reason(self, q0: np.ndarray, q1: np.ndarray,
