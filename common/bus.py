@@ -287,6 +287,7 @@ class Bus:
         self.errors_reported = 0
         self.instance = f"{os.getpid()}-{uuid.uuid4().hex[:8]}"
         self._alive: dict[str, set[str]] | None = None  # service -> its live instances
+        self._first_seen: dict[tuple[str, str], float] = {}  # (service, instance) -> when
         self._alive_lock = threading.Lock()
         self._alive_sub: Any = None
 
@@ -371,17 +372,20 @@ class Bus:
                     instances.discard(instance)
                 else:
                     instances.add(instance)
+                    self._first_seen.setdefault((service, instance), time.monotonic())
 
         self._alive_sub = self.session.liveliness().declare_subscriber(
             self.keys.alive(), on_token, history=True)
 
-    def alive_instances(self, service: str) -> frozenset[str]:
-        """The live processes of `service`: one that is not among those seen before has
-        been (re)started since, even if no look in between saw the service gone."""
+    def started_since(self, service: str, since: float) -> bool:
+        """Whether a process of `service` first appeared after `since` (time.monotonic):
+        a restart, even one no look at `alive_services` saw as a gap. The same process
+        re-announcing (after a router restart) is not one."""
         if self._alive is None:
-            raise BusError(f"{self.service}: alive_instances needs track_alive() first")
+            raise BusError(f"{self.service}: started_since needs track_alive() first")
         with self._alive_lock:
-            return frozenset(self._alive.get(service, ()))
+            return any(name == service and seen > since
+                       for (name, _), seen in self._first_seen.items())
 
     def alive_services(self, timeout: float = 1.0) -> set[str]:
         if self._alive is not None:

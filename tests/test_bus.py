@@ -111,20 +111,30 @@ def test_liveliness_lists_services(make_bus):
     assert a.wait_for_services({"nonexistent"}, timeout=0.3) == {"nonexistent"}
 
 
-def test_a_restart_between_two_looks_is_a_new_instance(make_bus, router):
+def test_a_restart_between_two_looks_is_a_new_process(make_bus, router):
     watcher = make_bus("session")
     with pytest.raises(BusError, match="track_alive"):
-        watcher.alive_instances("motion")
+        watcher.started_since("motion", 0.0)
     watcher.track_alive()
     first = Bus(router, "motion")
     first.announce()
-    assert wait_until(lambda: watcher.alive_instances("motion") == {first.instance}, 5)
+    assert wait_until(lambda: "motion" in watcher.alive_services(), 5)
+    before = time.monotonic()
+    assert not watcher.started_since("motion", before)
     first.close()
     second = Bus(router, "motion")  # back before anyone looked again
     second.announce()
     try:
-        assert wait_until(lambda: watcher.alive_instances("motion") == {second.instance}, 5)
+        assert wait_until(lambda: watcher.started_since("motion", before), 5)
         assert second.instance != first.instance and "motion" in watcher.alive_services()
+        # The same process announcing again (as after a router restart) is no restart.
+        again = time.monotonic()
+        second._token.undeclare()
+        assert wait_until(lambda: "motion" not in watcher.alive_services(), 5)
+        second._token = None
+        second.announce()
+        assert wait_until(lambda: "motion" in watcher.alive_services(), 5)
+        assert not watcher.started_since("motion", again)
         assert "motion" in second.alive_services()  # the liveliness query agrees
     finally:
         second.close()

@@ -15,7 +15,6 @@ import time
 import uuid
 from typing import Any, Callable
 
-import zenoh
 
 from common import messages as m
 from common.bus import Bus
@@ -81,19 +80,13 @@ def run_session(bus: Bus, command: str, args: dict[str, Any], timeout: float,
                 cond.notify_all()
 
     bus.track_alive()
-    lost = threading.Event()  # the session process went away, even if it is back already
-
-    def on_token(sample: zenoh.Sample) -> None:
-        if sample.kind == zenoh.SampleKind.DELETE:
-            lost.set()
-
-    bus.session.liveliness().declare_subscriber(bus.keys.alive("session"), on_token)
     bus.subscribe(bus.keys.session_status, m.SessionStatus, on_status, queue_size=256)
     commands = bus.publisher(bus.keys.session_command, m.SessionCommand)
     missing = bus.wait_for_services(["session"], timeout=15)
     if missing:
         raise RuntimeError("the session service is not running (start it with surfpath up)")
     time.sleep(0.3)  # let the session's subscription match ours
+    sent = time.monotonic()
     commands.put(m.SessionCommand(request_id=request_id, command=command, args=args))
     seen = 0
     deadline = time.monotonic() + timeout
@@ -114,14 +107,14 @@ def run_session(bus: Bus, command: str, args: dict[str, Any], timeout: float,
             echo(f"[{status.step:<10}] {status.message}")
             if status.state in ("done", "failed"):
                 return status
-        if lost.is_set():
-            raise RuntimeError("the session service stopped during the session")
+        if bus.started_since("session", sent):  # a new process: it never heard of ours
+            raise RuntimeError("the session service restarted during the session")
         now = time.monotonic()
         if now > deadline:
             raise TimeoutError(f"no session progress within {timeout:.0f} s")
-        if now > next_check:  # a liveliness query can miss under load: need 3 s of absence
-            next_check = now + 1.0
-            if "session" in bus.alive_services(timeout=1.0):
+        if now > next_check:  # gone, or the router is restarting: allow it 3 s to return
+            next_check = now + 0.5
+            if "session" in bus.alive_services():
                 missing_since = None
             elif missing_since is None:
                 missing_since = now

@@ -121,13 +121,13 @@ class InspectionSession:
     def _await(self, step: str, service: str, cls: type[m.Message], request_id: str,
                send: Callable[[], None], resend: bool = True,
                timeout: float | None = None, progress: float = 0.0,
-               known: frozenset[str] | None = None) -> Any:
-        """Send, then wait for the result. A new process of `service` (restarted since the
-        step began, or since `known` was taken: the step that fed it) has lost what it
-        held: the request is sent again when that is safe (`resend`, never a motion),
-        else the step fails naming it. The same process back after a loss (a router
-        restart) is waited for."""
-        known = self.bus.alive_instances(service) if known is None else known
+               since: float | None = None) -> Any:
+        """Send, then wait for the result. A process of `service` started since the step
+        began (or since `since`: the step that fed it) has lost what it held: the request
+        is sent again when that is safe (`resend`, never a motion), else the step fails
+        naming it. The same process back after a loss (a router restart, which may have
+        lost the request or its answer) is asked again when that is safe, else waited for."""
+        since = time.monotonic() if since is None else since
         send()
         timeout = timeout or self.config.session.step_timeout_s
         started = time.monotonic()
@@ -150,9 +150,9 @@ class InspectionSession:
                 self.report(step, f"waiting for {service} ({now - started:.0f} s)", progress)
             if now >= next_check:
                 next_check = now + 0.5
-                instances = self.bus.alive_instances(service)
-                restarted = bool(instances - known)
-                if not instances and lost_since is None:
+                alive = service in self.bus.alive_services()
+                restarted = self.bus.started_since(service, since)
+                if not alive and lost_since is None:
                     lost_since = now
                     log.warning("[%s] %s is not alive; waiting for it to come back", step, service)
                 elif restarted:
@@ -160,11 +160,18 @@ class InspectionSession:
                         raise StepFailed(step, service, f"service {service} restarted during "
                                          f"the step; not repeating it")
                     log.warning("[%s] %s restarted; asking again", step, service)
-                    known, lost_since, deadline = instances, None, now + timeout
+                    since, lost_since, deadline = now, None, now + timeout
                     send()
-                elif instances and lost_since is not None:
-                    log.warning("[%s] %s is back (the same process); waiting on", step, service)
+                elif alive and lost_since is not None:
                     lost_since = None
+                    if resend:
+                        log.warning("[%s] %s is back (the same process); asking again",
+                                    step, service)
+                        deadline = now + timeout
+                        send()
+                    else:
+                        log.warning("[%s] %s is back (the same process); waiting on",
+                                    step, service)
                 if lost_since is not None and now - lost_since > LOST_SERVICE_S:
                     raise StepFailed(step, service, f"service {service} is not running "
                                      f"(gone for {now - lost_since:.0f} s)")
@@ -211,12 +218,12 @@ class InspectionSession:
         return cloud
 
     def clusters(self, rid: str, chosen: list[int] | None, interactive: bool,
-                 profiler: frozenset[str]) -> list[int]:
+                 capture_began: float) -> list[int]:
         t0 = time.perf_counter()
-        # A profiler restarted since the capture (`profiler`: its processes then) has lost
-        # the cloud: fail fast, never re-ask.
+        # A profiler restarted since the capture began has lost the cloud: fail fast,
+        # never re-ask.
         clusters = self._await("clusters", "profiler", m.Clusters, rid, lambda: None,
-                               resend=False, known=profiler)
+                               resend=False, since=capture_began)
         self._timed("clusters", t0)
         choices = [{"id": int(i), "points": int(s),
                     "centroid": [round(float(c), 3) for c in cen],
@@ -241,14 +248,14 @@ class InspectionSession:
         return chosen
 
     def profiles_and_targets(self, rid: str, mode: str, cluster_ids: list[int],
-                             iteration: int, profiler: frozenset[str]) -> m.InspectionTargets:
+                             iteration: int, capture_began: float) -> m.InspectionTargets:
         t0 = time.perf_counter()
         self.report("profiles", f"slicing profiles ({mode})", 0.4)
-        targets_service = self.bus.alive_instances("targets")  # it hears the request too
+        requested = time.monotonic()  # the targets service hears the request too
         profiles = self._await("profiles", "profiler", m.Profiles, rid, lambda: self._profile.put(
             m.ProfileRequest(request_id=rid, mode=mode, cluster_ids=cluster_ids,
                              session_id=self.request_id, iteration=iteration)), resend=False,
-            known=profiler)
+            since=capture_began)
         self._timed("profiles", t0)
         n_profiles = len(profiles.axes)
         self.summary["profiles"] = self.summary.get("profiles", 0) + n_profiles
@@ -258,7 +265,7 @@ class InspectionSession:
                     profiles=n_profiles, profile_points=len(profiles.points))
         t0 = time.perf_counter()
         targets = self._await("targets", "targets", m.InspectionTargets, rid, lambda: None,
-                              resend=False, known=targets_service)
+                              resend=False, since=requested)
         self._timed("targets", t0)
         self.summary["targets"] = len(targets.camera_poses)
         self.summary["path_length_m"] = round(targets.path_length_m, 3)
@@ -351,10 +358,11 @@ class InspectionSession:
             if iterations > 1:
                 self.report("auto", f"iteration {iteration + 1}/{iterations}",
                             iteration / iterations)
-            profiler = self.bus.alive_instances("profiler")
+            capture_began = time.monotonic()
             self.capture(rid, samples, iteration)
-            chosen = self.clusters(rid, cluster_ids, interactive and iteration == 0, profiler)
-            targets = self.profiles_and_targets(rid, mode, chosen, iteration, profiler)
+            chosen = self.clusters(rid, cluster_ids, interactive and iteration == 0,
+                                   capture_began)
+            targets = self.profiles_and_targets(rid, mode, chosen, iteration, capture_began)
             plan = self.check_ik(_tail(targets, executed))
             joints.append(np.where(plan.reachable[:, None], plan.q, np.nan))
             if do_execute:
