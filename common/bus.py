@@ -36,6 +36,10 @@ class BusError(RuntimeError):
     """A query that got no answer, or an answer that is an error."""
 
 
+class NoReply(BusError):
+    """A query that got no reply at all: nobody answered, or the link went down."""
+
+
 def zenoh_config(bus: BusConfig, role: str = "service") -> zenoh.Config:
     """The zenoh.Config for a service (`role="service"`) or for the bus router."""
     conf = zenoh.Config()
@@ -324,7 +328,9 @@ class Bus:
 
     def query(self, key: str, request: m.Message, reply_cls: type[M],
               timeout: float = 10.0) -> list[M]:
-        """Send a query and collect every reply; raises BusError on none or on an error."""
+        """Send a query and collect every reply; raises BusError on an error reply and
+        NoReply on none."""
+        started = time.monotonic()
         replies = self.session.get(key, payload=request.encode(), timeout=timeout,
                                    consolidation=zenoh.ConsolidationMode.NONE,
                                    target=zenoh.QueryTarget.ALL)
@@ -337,7 +343,8 @@ class Bus:
             except m.MessageError as exc:
                 raise BusError(f"{key}: undecodable reply: {exc}") from None
         if not out:
-            raise BusError(f"{key}: no reply within {timeout:.1f} s (is the service running?)")
+            raise NoReply(f"{key}: no reply after {time.monotonic() - started:.1f} s "
+                          f"(of {timeout:.1f} s; is the service running?)")
         return out
 
     def report_error(self, key: str, reason: str, request_id: str = "") -> None:
@@ -425,6 +432,14 @@ class Bus:
         self.close()
 
 
+def wait_for_stop(stop: threading.Event) -> None:
+    """Block the main thread until `stop` is set, in short waits: Python runs a signal
+    handler only between them, and a SIGTERM taken by one of Zenoh's threads does not
+    wake a wait without a timeout."""
+    while not stop.wait(0.2):
+        pass
+
+
 def close_session(session: zenoh.Session, token: Any, who: str, timeout: float) -> None:
     """Undeclare `token` and close `session`, waiting at most `timeout`: closing a Zenoh
     session while its peers leave too has hung for seconds, and a stop must stay prompt."""
@@ -450,6 +465,6 @@ def run_router(config: Config, stop: threading.Event) -> None:
         Keys(config.bus.prefix).alive("router", f"{os.getpid()}-{uuid.uuid4().hex[:8]}"))
     log.info("bus router listening on %s", ", ".join(config.bus.router_listen))
     try:
-        stop.wait()
+        wait_for_stop(stop)
     finally:
         close_session(session, token, "router", 1.5)

@@ -9,7 +9,7 @@ import sys
 import threading
 from typing import Any, Callable, Protocol
 
-from common.bus import Bus, BusError
+from common.bus import Bus, BusError, wait_for_stop
 from common.config import Config, ConfigError, add_config_args, config_from_args
 from common.log import setup_logging
 
@@ -58,7 +58,7 @@ def service_main(name: str, factory: ServiceFactory, argv: list[str] | None = No
         service.start()
         bus.announce()
         log.info("ready")
-        stop.wait()
+        wait_for_stop(stop)
         service.stop()
     finally:
         bus.close()

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import socket
 import threading
 import time
 from pathlib import Path
@@ -47,24 +48,38 @@ def stack_env(config: Config, tmp: Path, **extra: Any) -> dict[str, str]:
     return env
 
 
-def start_stack(tmp: Path, errors: list[m.ErrorReport] | None = None,
+def start_stack(tmp: Path, errors: list[m.ErrorReport] | None = None, mode: str = "peer",
                 **extra: Any) -> tuple[Stack, Bus, Config]:
     """Every compose service, alive on the bus; the caller stops stack and bus. `errors`
-    collects every error report from before the services start."""
-    config = load_config(overrides=bus_overrides(free_port()), env={})
-    stack = Stack(select(load_compose(), []), stack_env(config, tmp, **extra),
+    collects every error report from before the services start; `mode` is every
+    session's Zenoh mode but the router's."""
+    config = load_config(overrides=[*bus_overrides(free_port()), f'bus.mode="{mode}"'], env={})
+    stack = Stack(select(load_compose(), []),
+                  stack_env(config, tmp, **{"bus.mode": mode, **extra}),
                   log_file=tmp / "services.log")
-    bus = Bus(config, "test")  # a peer: it joins the router once that is up
+    if mode == "peer":
+        bus = Bus(config, "test")  # a peer joins the router once that is up
+    else:
+        stack.start()  # a client needs the router first
+        assert wait_until(lambda: _router_listens(config), 30, 0.2), "the router never listened"
+        bus = Bus(config, "test")
     bus.track_alive()
     if errors is not None:
         bus.subscribe(bus.keys.error, m.ErrorReport, errors.append, queue_size=1024)
-    stack.start()
+    if mode == "peer":
+        stack.start()
     missing = stack.wait_ready(bus, 120)
     if missing:
         bus.close()
         stack.stop()
         raise AssertionError(f"not alive: {missing}\n" + (tmp / "services.log").read_text()[-4000:])
     return stack, bus, config
+
+
+def _router_listens(config: Config) -> bool:
+    host, port = config.bus.connect[0].split("/", 1)[1].rsplit(":", 1)
+    with socket.socket() as probe:
+        return probe.connect_ex((host, int(port))) == 0
 
 
 @pytest.fixture(scope="module")
@@ -155,6 +170,37 @@ def test_each_killed_service_is_restarted_and_the_session_recovers_or_names_it(s
         reader = RecordingReader(path)
         kinds = {type(decode_recorded(r)).__name__ for r in reader}
         assert "SessionStatus" in kinds, (path, kinds)
+
+
+def test_a_router_restart_in_client_mode_is_ridden_out(tmp_path):
+    """As clients of the router (required with access control) every session loses its
+    link and its tokens when the router dies: the session waits for the same processes
+    to come back and asks again, and completes."""
+    stack, bus, _ = start_stack(tmp_path, mode="client")
+    try:
+        assert inspect(bus).state == "done"
+        for step in ("capture", "profiles", "execute"):
+            reached = threading.Event()
+            result: dict[str, Any] = {}
+
+            def run(step: str = step, result: dict[str, Any] = result,
+                    reached: threading.Event = reached) -> None:
+                result["status"] = inspect(bus, timeout=90,
+                                           on_step=lambda s: s == step and reached.set())
+
+            thread = threading.Thread(target=run, daemon=True)
+            thread.start()
+            assert reached.wait(60), step
+            pid = stack.pid_of("router")
+            os.kill(pid, signal.SIGKILL)
+            thread.join(120)
+            status = result.get("status")
+            assert status is not None and status.state == "done", (step, status)
+            print(f"router killed at {step}: the session completed")
+            _wait_restarted(stack, bus, "router", pid)
+    finally:
+        bus.close()
+        stack.stop()
 
 
 def test_a_stalled_subscriber_never_stalls_the_camera_stream(stack):

@@ -26,6 +26,7 @@ log = logging.getLogger("motion")
 
 IDLE_HZ = 10.0
 PLANS_KEPT = 32
+COMMANDS_KEPT = 256
 
 
 class MotionService:
@@ -54,6 +55,11 @@ class MotionService:
                                        sim_speed=motion.sim_speed)
         self._plans: collections.OrderedDict[str, Planned] = collections.OrderedDict()
         self._plans_lock = threading.Lock()
+        # Motion commands by request id, with their result once there is one: a command
+        # sent again (its sender lost the answer to a router restart) is never run twice.
+        self._commands: collections.OrderedDict[str, m.MotionResult | None] = \
+            collections.OrderedDict()
+        self._commands_lock = threading.Lock()
         self._busy = threading.Lock()
         # placo's model and the collision checker are used by the IK query, the command
         # and the motion threads: one at a time.
@@ -100,9 +106,31 @@ class MotionService:
                 executed: int = 0, total: int = 0, duration: float = 0.0) -> None:
         if status == "failed":
             log.warning("%s %s failed: %s", cmd.command, cmd.request_id, reason)
-        self._result_pub.put(m.MotionResult(
+        result = m.MotionResult(
             request_id=cmd.request_id, command=cmd.command, status=status,
-            executed_targets=executed, total_targets=total, reason=reason, duration_s=duration))
+            executed_targets=executed, total_targets=total, reason=reason, duration_s=duration)
+        with self._commands_lock:
+            if cmd.request_id in self._commands:
+                self._commands[cmd.request_id] = result
+        self._result_pub.put(result)
+
+    def _seen_before(self, cmd: m.MotionCommand) -> bool:
+        """Whether this motion command came before; if so its result is sent again (or
+        comes when the motion ends), and it is not run again."""
+        with self._commands_lock:
+            if cmd.request_id not in self._commands:
+                self._commands[cmd.request_id] = None
+                while len(self._commands) > COMMANDS_KEPT:
+                    self._commands.popitem(last=False)
+                return False
+            result = self._commands[cmd.request_id]
+        if result is None:
+            log.info("%s %s again: already under way, not started twice", cmd.command,
+                     cmd.request_id)
+        else:
+            log.info("%s %s again: sending its result again", cmd.command, cmd.request_id)
+            self._result_pub.put(result)
+        return True
 
     def _on_command(self, cmd: m.MotionCommand) -> None:
         if cmd.command in ("stop", "pause", "resume"):
@@ -112,6 +140,8 @@ class MotionService:
             else:
                 self._result(cmd, "failed", f"nothing to {cmd.command}: the arm is "
                              + ("idle" if cmd.command != "resume" else "not paused"))
+            return
+        if self._seen_before(cmd):
             return
         if cmd.command == "execute":
             job = self._prepare_execute(cmd)

@@ -22,6 +22,7 @@ from services.sampler.stages import FrameCloud
 log = logging.getLogger("sampler")
 
 STREAM_BUFFER = 128  # raw frames kept while a capture waits on the stream
+CLOUDS_KEPT = 4  # merged clouds kept to send again (a few MB each)
 
 
 class SamplerService:
@@ -38,6 +39,9 @@ class SamplerService:
         self._received = 0  # frames seen on the stream while some capture waited
         self._stream: collections.deque = collections.deque(maxlen=STREAM_BUFFER)
         self.captures = 0
+        # The last clouds by request id: a capture asked for again (its cloud lost to a
+        # router restart) is sent again, not taken again.
+        self._sent: collections.OrderedDict[str, PointCloud] = collections.OrderedDict()
 
     def start(self) -> None:
         self.bus.subscribe_raw(self.keys.camera_frame("*"), self._on_frame, stream=True,
@@ -135,6 +139,12 @@ class SamplerService:
     # -- captures
 
     def _on_capture(self, request: CaptureRequest) -> None:
+        with self._cond:
+            again = self._sent.get(request.request_id)
+        if again is not None:
+            log.info("capture %s again: sending its cloud again", request.request_id)
+            self._cloud_pub.put(again)
+            return
         t0 = time.perf_counter()
         params = self.config.pipeline
         timings = Timings()
@@ -153,6 +163,10 @@ class SamplerService:
             self.bus.report_error(self.keys.capture, str(exc), request.request_id)
             return
         cloud.timings_ms["after_last_frame"] = round((time.perf_counter() - t_last) * 1e3, 3)
+        with self._cond:
+            self._sent[request.request_id] = cloud
+            while len(self._sent) > CLOUDS_KEPT:
+                self._sent.popitem(last=False)
         self._cloud_pub.put(cloud)
         self.captures += 1
         log.info("capture %s: %d frames from the %s in %.0f ms; merged %d points of samples "

@@ -22,6 +22,9 @@ from common.cli import UsageError, command
 from common.config import add_config_args, config_from_args
 from common.log import setup_logging
 
+# Without news this long, ask the session for its last status (one may have been lost).
+STATUS_POLL_S = 5.0
+
 
 def add_session_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mode", help="profile mode: centre-x, centre-y, multi-x, multi-y, "
@@ -76,6 +79,8 @@ def run_session(bus: Bus, command: str, args: dict[str, Any], timeout: float,
     def on_status(msg: m.SessionStatus) -> None:
         if msg.request_id == request_id:
             with cond:
+                if statuses and msg == statuses[-1]:
+                    return  # sent again on our asking: nothing new
                 statuses.append(msg)
                 cond.notify_all()
 
@@ -91,12 +96,14 @@ def run_session(bus: Bus, command: str, args: dict[str, Any], timeout: float,
     seen = 0
     deadline = time.monotonic() + timeout
     next_check, missing_since = time.monotonic() + 1.0, None
+    last_news = time.monotonic()
     while True:
         with cond:
             cond.wait_for(lambda: len(statuses) > seen, timeout=0.5)
             new, seen = statuses[seen:], len(statuses)
         if new:
-            deadline = time.monotonic() + timeout
+            last_news = time.monotonic()
+            deadline = last_news + timeout
         for status in new:
             if status.state == "waiting":
                 answer = prompt(status)
@@ -112,6 +119,9 @@ def run_session(bus: Bus, command: str, args: dict[str, Any], timeout: float,
         now = time.monotonic()
         if now > deadline:
             raise TimeoutError(f"no session progress within {timeout:.0f} s")
+        if now - last_news > STATUS_POLL_S:  # a status may have been lost: ask for the last
+            last_news = now
+            commands.put(m.SessionCommand(request_id=request_id, command="status"))
         if now > next_check:  # gone, or the router is restarting: allow it 3 s to return
             next_check = now + 0.5
             if "session" in bus.alive_services():

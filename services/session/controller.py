@@ -24,7 +24,7 @@ from typing import Any, Callable
 import numpy as np
 
 from common import messages as m
-from common.bus import Bus, BusError
+from common.bus import Bus, BusError, NoReply
 from common.config import Config
 
 log = logging.getLogger(__name__)
@@ -121,13 +121,18 @@ class InspectionSession:
     def _await(self, step: str, service: str, cls: type[m.Message], request_id: str,
                send: Callable[[], None], resend: bool = True,
                timeout: float | None = None, progress: float = 0.0,
-               since: float | None = None) -> Any:
+               since: float | None = None, resend_to_same: bool | None = None,
+               again: Callable[[], None] | None = None) -> Any:
         """Send, then wait for the result. A process of `service` started since the step
         began (or since `since`: the step that fed it) has lost what it held: the request
-        is sent again when that is safe (`resend`, never a motion), else the step fails
+        is sent again when that is safe (`resend`; never a motion), else the step fails
         naming it. The same process back after a loss (a router restart, which may have
-        lost the request or its answer) is asked again when that is safe, else waited for."""
+        lost the request or its answer) is asked again when that is safe
+        (`resend_to_same`, default `resend`; a motion is, as motion never runs one
+        request twice), else waited for. Asking again calls `again` (default `send`)."""
         since = time.monotonic() if since is None else since
+        resend_to_same = resend if resend_to_same is None else resend_to_same
+        again = again or send
         send()
         timeout = timeout or self.config.session.step_timeout_s
         started = time.monotonic()
@@ -161,14 +166,14 @@ class InspectionSession:
                                          f"the step; not repeating it")
                     log.warning("[%s] %s restarted; asking again", step, service)
                     since, lost_since, deadline = now, None, now + timeout
-                    send()
+                    again()
                 elif alive and lost_since is not None:
                     lost_since = None
-                    if resend:
+                    if resend_to_same:
                         log.warning("[%s] %s is back (the same process); asking again",
                                     step, service)
                         deadline = now + timeout
-                        send()
+                        again()
                     else:
                         log.warning("[%s] %s is back (the same process); waiting on",
                                     step, service)
@@ -179,6 +184,16 @@ class InspectionSession:
                 raise StepFailed(step, service, f"no answer from {service} within "
                                  f"{timeout:.0f} s")
             self.inbox.wait(0.05)
+
+    def _comes_back(self, service: str, deadline: float) -> bool:
+        """Wait (at most LOST_SERVICE_S, and not past `deadline`) until `service` is alive."""
+        until = min(time.monotonic() + LOST_SERVICE_S, deadline)
+        while service not in self.bus.alive_services():
+            if time.monotonic() >= until or self._cancelled.is_set():
+                return False
+            time.sleep(0.1)
+        time.sleep(0.3)  # its queryable declared anew on the router too
+        return True
 
     def _timed(self, name: str, t0: float) -> float:
         ms = (time.perf_counter() - t0) * 1e3
@@ -196,7 +211,7 @@ class InspectionSession:
         self.report("start_pose", f"moving to {start_pose}", 0.05)
         result = self._await("start_pose", "motion", m.MotionResult, cid, lambda: self._motion.put(
             m.MotionCommand(request_id=cid, command="move_to", start_pose=start_pose)),
-            resend=False)
+            resend=False, resend_to_same=True)
         if result.status != "completed":
             raise StepFailed("start_pose", "motion", f"move to {start_pose} {result.status}: "
                              f"{result.reason}")
@@ -205,9 +220,11 @@ class InspectionSession:
     def capture(self, rid: str, samples: int, iteration: int) -> m.PointCloud:
         t0 = time.perf_counter()
         self.report("capture", f"capturing {samples} frame(s)", 0.15)
-        cloud = self._await("capture", "sampler", m.PointCloud, rid, lambda: self._capture.put(
-            m.CaptureRequest(request_id=rid, samples=samples, camera_id=self.config.camera.camera_id,
-                             session_id=self.request_id, iteration=iteration)))
+        self._last_capture = m.CaptureRequest(
+            request_id=rid, samples=samples, camera_id=self.config.camera.camera_id,
+            session_id=self.request_id, iteration=iteration)
+        cloud = self._await("capture", "sampler", m.PointCloud, rid,
+                            lambda: self._capture.put(self._last_capture))
         ms = self._timed("capture", t0)
         self.summary["frames"] = self.summary.get("frames", 0) + samples
         self.summary["points"] = self.summary.get("points", 0) + len(cloud.points)
@@ -220,10 +237,12 @@ class InspectionSession:
     def clusters(self, rid: str, chosen: list[int] | None, interactive: bool,
                  capture_began: float) -> list[int]:
         t0 = time.perf_counter()
-        # A profiler restarted since the capture began has lost the cloud: fail fast,
-        # never re-ask.
+        # A profiler restarted since the capture began has lost the cloud: fail fast. The
+        # same profiler back after a loss may have missed the cloud: the sampler sends it
+        # again when asked for the same capture.
         clusters = self._await("clusters", "profiler", m.Clusters, rid, lambda: None,
-                               resend=False, since=capture_began)
+                               resend=False, since=capture_began, resend_to_same=True,
+                               again=lambda: self._capture.put(self._last_capture))
         self._timed("clusters", t0)
         choices = [{"id": int(i), "points": int(s),
                     "centroid": [round(float(c), 3) for c in cen],
@@ -255,7 +274,7 @@ class InspectionSession:
         profiles = self._await("profiles", "profiler", m.Profiles, rid, lambda: self._profile.put(
             m.ProfileRequest(request_id=rid, mode=mode, cluster_ids=cluster_ids,
                              session_id=self.request_id, iteration=iteration)), resend=False,
-            since=capture_began)
+            since=capture_began, resend_to_same=True)
         self._timed("profiles", t0)
         n_profiles = len(profiles.axes)
         self.summary["profiles"] = self.summary.get("profiles", 0) + n_profiles
@@ -277,11 +296,18 @@ class InspectionSession:
     def check_ik(self, targets: m.InspectionTargets) -> m.MotionPlan:
         t0 = time.perf_counter()
         self.report("ik", f"checking {len(targets.camera_poses)} targets with IK", 0.65)
-        try:
-            plan = self.bus.query(self.bus.keys.ik_query, targets, m.MotionPlan,
-                                  timeout=self.config.session.step_timeout_s)[0]
-        except BusError as exc:
-            raise StepFailed("ik", "motion", str(exc)) from None
+        deadline = time.monotonic() + self.config.session.step_timeout_s
+        while True:  # a query is safe to repeat: the link may have gone (a router restart)
+            try:
+                plan = self.bus.query(self.bus.keys.ik_query, targets, m.MotionPlan,
+                                      timeout=max(deadline - time.monotonic(), 0.1))[0]
+                break
+            except NoReply as exc:
+                if time.monotonic() >= deadline or not self._comes_back("motion", deadline):
+                    raise StepFailed("ik", "motion", str(exc)) from None
+                log.warning("[ik] %s; asking motion again", exc)
+            except BusError as exc:
+                raise StepFailed("ik", "motion", str(exc)) from None
         self._timed("ik", t0)
         reachable = int(plan.reachable.sum())
         unreachable = [{"target": i, "reason": r} for i, r in enumerate(plan.reasons) if r]
@@ -308,7 +334,7 @@ class InspectionSession:
         self.report("execute", f"executing {int(plan.reachable.sum())} targets", 0.75)
         result = self._await("execute", "motion", m.MotionResult, cid, lambda: self._motion.put(
             m.MotionCommand(request_id=cid, command="execute", plan_request_id=plan.request_id)),
-            resend=False, progress=0.8,
+            resend=False, resend_to_same=True, progress=0.8,
             timeout=self.config.session.step_timeout_s + 1.5 * (
                 plan.cycle_time_s / self.config.motion.sim_speed))
         self._timed("execute", t0)

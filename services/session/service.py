@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import collections
 import logging
 import threading
 from typing import Any
@@ -16,6 +17,7 @@ from services.session.controller import Cancelled, Inbox, InspectionSession, Ste
 log = logging.getLogger(__name__)
 
 ANSWER_TIMEOUT_S = 600.0
+STATUSES_KEPT = 64
 
 
 class SessionService:
@@ -26,11 +28,14 @@ class SessionService:
         self._cancelled = threading.Event()
         self._answers: dict[str, Any] = {}
         self._answer_cond = threading.Condition()
+        # The last status of recent sessions: a client that lost some (a router restart)
+        # asks for it again with the "status" command.
+        self._last: collections.OrderedDict[str, m.SessionStatus] = collections.OrderedDict()
 
     def start(self) -> None:
         self.bus.track_alive()
         self.inbox = Inbox(self.bus)
-        self._status = self.bus.publisher(self.bus.keys.session_status, m.SessionStatus)
+        self._status_pub = self.bus.publisher(self.bus.keys.session_status, m.SessionStatus)
         self.bus.subscribe(self.bus.keys.session_command, m.SessionCommand, self.on_command,
                            queue_size=64)
 
@@ -39,7 +44,24 @@ class SessionService:
         if self._running is not None:
             self._running.join(3.0)
 
+    def _status(self, status: m.SessionStatus) -> None:
+        with self._lock:
+            self._last[status.request_id] = status
+            self._last.move_to_end(status.request_id)
+            while len(self._last) > STATUSES_KEPT:
+                self._last.popitem(last=False)
+        self._status_pub.put(status)
+
     def on_command(self, cmd: m.SessionCommand) -> None:
+        if cmd.command == "status":
+            with self._lock:
+                last = self._last.get(cmd.request_id)
+            if last is None:
+                self.bus.report_error(self.bus.keys.session_command,
+                                      f"no session {cmd.request_id!r} here", cmd.request_id)
+            else:
+                self._status_pub.put(last)
+            return
         if cmd.command == "answer":
             with self._answer_cond:
                 self._answers[str(cmd.args.get("step", ""))] = cmd.args.get("value")
@@ -51,7 +73,7 @@ class SessionService:
         if cmd.command not in ("inspect", "replay"):
             self.bus.report_error(self.bus.keys.session_command,
                                   f"unknown session command {cmd.command!r} "
-                                  "(inspect, replay, answer, cancel)", cmd.request_id)
+                                  "(inspect, replay, answer, cancel, status)", cmd.request_id)
             return
         with self._lock:
             if self._running is not None and self._running.is_alive():
@@ -82,7 +104,7 @@ class SessionService:
 
     def _run(self, cmd: m.SessionCommand) -> None:
         session = InspectionSession(self.bus, self.config, self.inbox, cmd.request_id,
-                                    self._status.put, lambda *a: None, self._cancelled)
+                                    self._status, lambda *a: None, self._cancelled)
         session._ask = self._ask(session)
         try:
             summary = session.replay(cmd.args) if cmd.command == "replay" else session.run(cmd.args)

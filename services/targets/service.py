@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import collections
 import dataclasses
 import logging
 import threading
@@ -25,6 +26,10 @@ class TargetsService:
         self.bus, self.config = bus, config
         TargetParams.from_config(config.pipeline)  # a bad parameter fails at start-up
         self._sessions: dict[str, Targets] = {}  # session_id -> accumulated auto-mode path
+        # The targets sent per request id: profiles that come again (asked for again after a
+        # router restart) get the same targets, and an auto-mode path is not stitched twice.
+        self._sent: collections.OrderedDict[str, m.InspectionTargets] = \
+            collections.OrderedDict()
         self._lock = threading.Lock()
         self._pub = None
 
@@ -36,6 +41,12 @@ class TargetsService:
         """Subscriptions and publishers close with the bus."""
 
     def on_profiles(self, msg: m.Profiles) -> None:
+        with self._lock:
+            again = self._sent.get(msg.request_id)
+        if again is not None:  # profiles sent again: the same targets, never stitched twice
+            log.info("%s again: sending its targets again", msg.request_id)
+            self._pub.put(again)
+            return
         t0 = time.perf_counter()
         try:
             params = self._params(msg.parameters)
@@ -62,6 +73,10 @@ class TargetsService:
             iteration=msg.iteration,
             timings_ms={"targets": 1e3 * (t1 - t0), "stitch": 1e3 * (t2 - t1),
                         "total": 1e3 * (time.perf_counter() - t0)})
+        with self._lock:
+            self._sent[msg.request_id] = out
+            while len(self._sent) > MAX_SESSIONS:
+                self._sent.popitem(last=False)
         self._pub.put(out)
         log.info("%s: %d profile points -> %d new targets, %d in path (%.3f m) in %.1f ms",
                  msg.request_id, counts["profile_points"], counts["targets"], len(targets),
