@@ -271,10 +271,11 @@ class InspectionSession:
         t0 = time.perf_counter()
         self.report("profiles", f"slicing profiles ({mode})", 0.4)
         requested = time.monotonic()  # the targets service hears the request too
-        profiles = self._await("profiles", "profiler", m.Profiles, rid, lambda: self._profile.put(
-            m.ProfileRequest(request_id=rid, mode=mode, cluster_ids=cluster_ids,
-                             session_id=self.request_id, iteration=iteration)), resend=False,
-            since=capture_began, resend_to_same=True)
+        request = m.ProfileRequest(request_id=rid, mode=mode, cluster_ids=cluster_ids,
+                                   session_id=self.request_id, iteration=iteration)
+        profiles = self._await("profiles", "profiler", m.Profiles, rid,
+                               lambda: self._profile.put(request), resend=False,
+                               since=capture_began, resend_to_same=True)
         self._timed("profiles", t0)
         n_profiles = len(profiles.axes)
         self.summary["profiles"] = self.summary.get("profiles", 0) + n_profiles
@@ -283,8 +284,11 @@ class InspectionSession:
         self.report("profiles", f"{n_profiles} profiles, {len(profiles.points)} points", 0.5,
                     profiles=n_profiles, profile_points=len(profiles.points))
         t0 = time.perf_counter()
+        # The same targets service back after a loss: the profiles are asked for again,
+        # and it answers them with the targets it made, or makes them if it never got them.
         targets = self._await("targets", "targets", m.InspectionTargets, rid, lambda: None,
-                              resend=False, since=requested)
+                              resend=False, since=requested, resend_to_same=True,
+                              again=lambda: self._profile.put(request))
         self._timed("targets", t0)
         self.summary["targets"] = len(targets.camera_poses)
         self.summary["path_length_m"] = round(targets.path_length_m, 3)
