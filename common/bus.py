@@ -289,7 +289,7 @@ class Bus:
         self._error_pub = Publisher(self, self.keys.error, m.ErrorReport, stream=False)
         self._token: Any = None
         self.errors_reported = 0
-        self.instance = f"{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        self.instance = new_instance_id()
         self._alive: dict[str, set[str]] | None = None  # service -> its live instances
         self._first_seen: dict[tuple[str, str], float] = {}  # (service, instance) -> when
         self._alive_lock = threading.Lock()
@@ -432,6 +432,11 @@ class Bus:
         self.close()
 
 
+def new_instance_id() -> str:
+    """Names one process's liveliness token: a restarted process gets a new one."""
+    return f"{os.getpid()}-{uuid.uuid4().hex[:8]}"
+
+
 def wait_for_stop(stop: threading.Event) -> None:
     """Block the main thread until `stop` is set, in short waits: Python runs a signal
     handler only between them, and a SIGTERM taken by one of Zenoh's threads does not
@@ -462,7 +467,7 @@ def run_router(config: Config, stop: threading.Event) -> None:
     """Hold a Zenoh router session where the services meet, until `stop` is set."""
     session = zenoh.open(zenoh_config(config.bus, role="router"))
     token = session.liveliness().declare_token(
-        Keys(config.bus.prefix).alive("router", f"{os.getpid()}-{uuid.uuid4().hex[:8]}"))
+        Keys(config.bus.prefix).alive("router", new_instance_id()))
     log.info("bus router listening on %s", ", ".join(config.bus.router_listen))
     try:
         wait_for_stop(stop)

@@ -1,15 +1,18 @@
-"""The thin loop every service runs: config, logging, bus, start, wait for a stop signal."""
+"""The thin loop every service runs: config, logging, bus, start, wait for a stop signal;
+and the request log that lets a service answer a repeated request without acting twice."""
 
 from __future__ import annotations
 
 import argparse
+import collections
 import logging
 import signal
-import sys
 import threading
 from typing import Any, Callable, Protocol
 
+from common import messages as m
 from common.bus import Bus, BusError, wait_for_stop
+from common.cli import command
 from common.config import Config, ConfigError, add_config_args, config_from_args
 from common.log import setup_logging
 
@@ -22,20 +25,8 @@ class Service(Protocol):
 ServiceFactory = Callable[[Bus, Config, argparse.Namespace], Service]
 
 
-def service_main(name: str, factory: ServiceFactory, argv: list[str] | None = None,
-                 add_arguments: Callable[[argparse.ArgumentParser], None] | None = None,
-                 description: str = "") -> int:
-    parser = argparse.ArgumentParser(prog=f"surfpath {name}", description=description)
-    add_config_args(parser)
-    if add_arguments:
-        add_arguments(parser)
-    args = parser.parse_args(argv)
-    log = setup_logging(name)
-    try:
-        config = config_from_args(args)
-    except ConfigError as exc:
-        print(f"surfpath {name}: configuration error: {exc}", file=sys.stderr)
-        return 2
+def stop_on_signals(log: logging.Logger) -> threading.Event:
+    """An event that SIGTERM and SIGINT set, each logged."""
     stop = threading.Event()
 
     def _on_signal(signum: int, _frame: Any) -> None:
@@ -44,23 +35,83 @@ def service_main(name: str, factory: ServiceFactory, argv: list[str] | None = No
 
     signal.signal(signal.SIGTERM, _on_signal)
     signal.signal(signal.SIGINT, _on_signal)
-    try:
-        bus = Bus(config, name)
-    except BusError as exc:
-        log.error("%s", exc)
-        return 1
-    try:
+    return stop
+
+
+def service_main(name: str, factory: ServiceFactory, argv: list[str] | None = None,
+                 add_arguments: Callable[[argparse.ArgumentParser], None] | None = None,
+                 description: str = "") -> int:
+    @command(f"surfpath {name}")
+    def run(argv: list[str] | None) -> int:
+        parser = argparse.ArgumentParser(prog=f"surfpath {name}", description=description)
+        add_config_args(parser)
+        if add_arguments:
+            add_arguments(parser)
+        args = parser.parse_args(argv)
+        log = setup_logging(name)
+        config = config_from_args(args)
+        stop = stop_on_signals(log)
         try:
-            service = factory(bus, config, args)
-        except (ConfigError, ValueError, FileNotFoundError) as exc:
-            log.error("cannot start: %s", exc)
-            return 2
-        service.start()
-        bus.announce()
-        log.info("ready")
-        wait_for_stop(stop)
-        service.stop()
-    finally:
-        bus.close()
-        logging.shutdown()
-    return 0
+            bus = Bus(config, name)
+        except BusError as exc:
+            log.error("%s", exc)
+            return 1
+        try:
+            try:
+                service = factory(bus, config, args)
+            except (ConfigError, ValueError, FileNotFoundError) as exc:
+                log.error("cannot start: %s", exc)
+                return 2
+            service.start()
+            bus.announce()
+            log.info("ready")
+            wait_for_stop(stop)
+            service.stop()
+        finally:
+            bus.close()
+            logging.shutdown()
+        return 0
+
+    return run(argv)
+
+
+class RequestLog:
+    """The answers a service sent, by request id (the newest `keep`). A request that comes
+    again, because its sender lost the answer to a router restart, gets the same answer
+    again, or none while the first is still being worked on: it is never acted on twice."""
+
+    def __init__(self, name: str, publish: Callable[[Any], None], keep: int):
+        self._log = logging.getLogger(name)
+        self._publish, self._keep = publish, keep
+        self._answers: collections.OrderedDict[str, m.Message | None] = \
+            collections.OrderedDict()
+        self._lock = threading.Lock()
+
+    def repeated(self, request_id: str) -> bool:
+        """True (having answered again) for a request seen before; else notes it as under
+        way and returns False: the caller acts on it, then calls `answer` or `forget`."""
+        with self._lock:
+            if request_id not in self._answers:
+                self._answers[request_id] = None
+                while len(self._answers) > self._keep:
+                    self._answers.popitem(last=False)
+                return False
+            answer = self._answers[request_id]
+        if answer is None:
+            self._log.info("%s again: still under way, not started twice", request_id)
+        else:
+            self._log.info("%s again: sending its answer again", request_id)
+            self._publish(answer)
+        return True
+
+    def answer(self, request_id: str, answer: m.Message) -> None:
+        """Publish `answer` and keep it for a repeat of the request."""
+        with self._lock:
+            if request_id in self._answers:
+                self._answers[request_id] = answer
+        self._publish(answer)
+
+    def forget(self, request_id: str) -> None:
+        """The request failed (and was reported): a repeat of it is acted on anew."""
+        with self._lock:
+            self._answers.pop(request_id, None)

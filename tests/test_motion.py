@@ -318,7 +318,7 @@ def test_a_move_is_swept_so_a_thin_pin_cannot_slip_between_checks() -> None:
     import open3d as o3d
     import pinocchio as pin
 
-    from services.motion.collision import CollisionChecker, obstacles_from_meshes
+    from services.motion.collision import CollisionChecker, aabb_corners, obstacles_from_meshes
 
     config = load_config(env={})
     q0 = np.array(config.start_poses["right_extended_med"].joints)
@@ -335,10 +335,7 @@ def test_a_move_is_swept_so_a_thin_pin_cannot_slip_between_checks() -> None:
         for gid, obj in enumerate(clear.geom.geometryObjects):
             if obj.parentJoint == 0:
                 continue
-            box = obj.geometry.aabb_local
-            local = np.array([[x, y, z] for x in (box.min_[0], box.max_[0])
-                              for y in (box.min_[1], box.max_[1])
-                              for z in (box.min_[2], box.max_[2])])
+            local = aabb_corners(obj.geometry.aabb_local)
             placement = clear.geom_data.oMg[gid]
             out.append(local @ placement.rotation.T + placement.translation)
         return np.vstack(out)

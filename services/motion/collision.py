@@ -81,6 +81,12 @@ def load_scene_obstacles(name_or_path: str) -> list[Obstacle]:
     return obstacles_from_scene(load_scene(name_or_path))
 
 
+def aabb_corners(box: Any) -> np.ndarray:
+    """(8, 3) corners of a coal AABB."""
+    return np.array([[x, y, z] for x in (box.min_[0], box.max_[0])
+                     for y in (box.min_[1], box.max_[1]) for z in (box.min_[2], box.max_[2])])
+
+
 class CollisionChecker:
     """Self-collision and scene collision of arm configurations q (7,)."""
 
@@ -122,6 +128,8 @@ class CollisionChecker:
                                 if self._link(pair.second).startswith("obstacle:")]
         self._margin = 0.0
         self.checks = 0  # configurations checked so far, for benchmarks
+        # The last move's ends and their clearances: a path's moves share them.
+        self._ends: dict[bytes, tuple[float, str]] = {}
         self.reach = self._reach()
         log.debug("collision model: %d geometries, %d pairs, %d obstacles in %.0f ms",
                   len(self.geom.geometryObjects), self.pairs, len(self.obstacles),
@@ -145,10 +153,7 @@ class CollisionChecker:
                 continue  # the base and the scene do not move
             k = arm.index(joint)
             obj.geometry.computeLocalAABB()
-            box = obj.geometry.aabb_local
-            corners = np.array([[x, y, z] for x in (box.min_[0], box.max_[0])
-                                for y in (box.min_[1], box.max_[1])
-                                for z in (box.min_[2], box.max_[2])])
+            corners = aabb_corners(obj.geometry.aabb_local)
             joint_to_body = self.data.oMi[joint].actInv(self.geom_data.oMg[gid])
             far = np.linalg.norm(corners @ joint_to_body.rotation.T
                                  + joint_to_body.translation, axis=1).max()
@@ -271,13 +276,14 @@ class CollisionChecker:
         needed, so a move may pass close to the scene; closer than MIN_CLEARANCE_M, or
         starting or ending that close, counts as a collision."""
         q0, q1 = np.asarray(q0, dtype=float), np.asarray(q1, dtype=float)
-        ends = []
+        ends = {}
         for name, q in (("start", q0), ("end", q1)):
-            clearance, reason = self._clearance(q)
+            key = q.tobytes()
+            clearance, reason = ends[key] = self._ends.get(key) or self._clearance(q)
             if not clearance:
                 return f"{reason} at the {name} of the move"
-            ends.append(clearance)
-        stack = [(0.0, 1.0, q0, q1, ends[0], ends[1])]
+        self._ends = ends
+        stack = [(0.0, 1.0, q0, q1, ends[q0.tobytes()][0], ends[q1.tobytes()][0])]
         while stack:
             fa, fb, a, b, ca, cb = stack.pop()
             if self.sweep_m(a, b) <= ca + cb and np.abs(b - a).max() <= step_rad:

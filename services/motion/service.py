@@ -15,7 +15,7 @@ from common import messages as m
 from common.bus import Bus
 from common.config import Config
 from common.robot import joint_limits
-from common.service import service_main
+from common.service import RequestLog, service_main
 from services.motion.collision import CollisionChecker, load_scene_obstacles
 from services.motion.executor import ArmBackend, ArmBusy, SimulatedArm
 from services.motion.ik import IkSettings, IkSolver
@@ -48,18 +48,15 @@ class MotionService:
         self.joint_limits = joint_limits()
         self._state_pub = bus.publisher(self.keys.joint_state, m.JointState, stream=True)
         self._plan_pub = bus.publisher(self.keys.motion_plan, m.MotionPlan)
-        self._result_pub = bus.publisher(self.keys.motion_result, m.MotionResult)
         start = np.array(config.start_poses[config.session.start_pose].joints)
         self.arm = arm or SimulatedArm(start, publish=self._state_pub.put,
                                        rate_hz=motion.joint_state_hz, idle_hz=IDLE_HZ,
                                        sim_speed=motion.sim_speed)
         self._plans: collections.OrderedDict[str, Planned] = collections.OrderedDict()
         self._plans_lock = threading.Lock()
-        # Motion commands by request id, with their result once there is one: a command
-        # sent again (its sender lost the answer to a router restart) is never run twice.
-        self._commands: collections.OrderedDict[str, m.MotionResult | None] = \
-            collections.OrderedDict()
-        self._commands_lock = threading.Lock()
+        # A motion command sent again (its sender lost the answer) is never run twice.
+        self._commands = RequestLog("motion", bus.publisher(
+            self.keys.motion_result, m.MotionResult).put, COMMANDS_KEPT)
         self._busy = threading.Lock()
         # placo's model and the collision checker are used by the IK query, the command
         # and the motion threads: one at a time.
@@ -109,28 +106,7 @@ class MotionService:
         result = m.MotionResult(
             request_id=cmd.request_id, command=cmd.command, status=status,
             executed_targets=executed, total_targets=total, reason=reason, duration_s=duration)
-        with self._commands_lock:
-            if cmd.request_id in self._commands:
-                self._commands[cmd.request_id] = result
-        self._result_pub.put(result)
-
-    def _seen_before(self, cmd: m.MotionCommand) -> bool:
-        """Whether this motion command came before; if so its result is sent again (or
-        comes when the motion ends), and it is not run again."""
-        with self._commands_lock:
-            if cmd.request_id not in self._commands:
-                self._commands[cmd.request_id] = None
-                while len(self._commands) > COMMANDS_KEPT:
-                    self._commands.popitem(last=False)
-                return False
-            result = self._commands[cmd.request_id]
-        if result is None:
-            log.info("%s %s again: already under way, not started twice", cmd.command,
-                     cmd.request_id)
-        else:
-            log.info("%s %s again: sending its result again", cmd.command, cmd.request_id)
-            self._result_pub.put(result)
-        return True
+        self._commands.answer(cmd.request_id, result)
 
     def _on_command(self, cmd: m.MotionCommand) -> None:
         if cmd.command in ("stop", "pause", "resume"):
@@ -141,7 +117,7 @@ class MotionService:
                 self._result(cmd, "failed", f"nothing to {cmd.command}: the arm is "
                              + ("idle" if cmd.command != "resume" else "not paused"))
             return
-        if self._seen_before(cmd):
+        if self._commands.repeated(cmd.request_id):
             return
         if cmd.command == "execute":
             job = self._prepare_execute(cmd)

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import struct
 import threading
 import time
@@ -29,6 +28,7 @@ from common.cli import UsageError, command, existing_file
 from common.config import add_config_args, config_from_args
 from common.keys import Keys
 from common.log import setup_logging
+from common.service import stop_on_signals
 
 log = logging.getLogger(__name__)
 
@@ -228,9 +228,7 @@ def main(argv: list[str] | None = None) -> int:
     topics = None
     if args.topics:
         topics = [t if t.startswith(prefix + "/") else f"{prefix}/{t}" for t in args.topics]
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    stop = stop_on_signals(log)
     bus = Bus(config, "replay")
     try:
         bus.announce()

@@ -88,11 +88,6 @@ class RecorderService:
     def frames_dropped(self) -> int:
         return sum(s.stats.dropped for s in self._subs)
 
-    @property
-    def held(self) -> int:
-        """Messages waiting in memory for the disk to work again."""
-        return len(self._backlog)
-
     def _on_reliable(self, item: tuple[str, bytes, Any]) -> None:
         if self._frames.intersects(item[0]):
             return  # the frame stream has its own bounded queue

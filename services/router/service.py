@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import signal
-import threading
 
 from common.bus import run_router
 from common.cli import command
 from common.config import add_config_args, config_from_args
 from common.log import setup_logging
+from common.service import stop_on_signals
 
 
 @command("surfpath router")
@@ -19,13 +18,5 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     log = setup_logging("router")
     config = config_from_args(args)
-    stop = threading.Event()
-
-    def on_signal(signum: int, _frame: object) -> None:
-        log.info("received %s, stopping", signal.Signals(signum).name)
-        stop.set()
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
-    run_router(config, stop)
+    run_router(config, stop_on_signals(log))
     return 0

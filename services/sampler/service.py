@@ -15,7 +15,7 @@ import zenoh
 from common.bus import Bus, BusError
 from common.config import Config
 from common.messages import CaptureRequest, MessageError, PointCloud, RgbdFrame
-from common.service import service_main
+from common.service import RequestLog, service_main
 from services.sampler.pipeline import PerceptionError, Timings, frame_cloud, merge_samples
 from services.sampler.stages import FrameCloud
 
@@ -32,16 +32,15 @@ class SamplerService:
         self.keys = bus.keys
         self.query_timeout_s = query_timeout_s
         self.stream_timeout_s = stream_timeout_s
-        self._cloud_pub = bus.publisher(self.keys.cloud, PointCloud)
         self._debug_pubs: dict[str, object] = {}
         self._cond = threading.Condition()
         self._waiting = 0
         self._received = 0  # frames seen on the stream while some capture waited
         self._stream: collections.deque = collections.deque(maxlen=STREAM_BUFFER)
         self.captures = 0
-        # The last clouds by request id: a capture asked for again (its cloud lost to a
-        # router restart) is sent again, not taken again.
-        self._sent: collections.OrderedDict[str, PointCloud] = collections.OrderedDict()
+        # A capture asked for again (its cloud lost) gets the same cloud, not new frames.
+        self._captures = RequestLog("sampler", bus.publisher(self.keys.cloud, PointCloud).put,
+                                    CLOUDS_KEPT)
 
     def start(self) -> None:
         self.bus.subscribe_raw(self.keys.camera_frame("*"), self._on_frame, stream=True,
@@ -139,11 +138,7 @@ class SamplerService:
     # -- captures
 
     def _on_capture(self, request: CaptureRequest) -> None:
-        with self._cond:
-            again = self._sent.get(request.request_id)
-        if again is not None:
-            log.info("capture %s again: sending its cloud again", request.request_id)
-            self._cloud_pub.put(again)
+        if self._captures.repeated(request.request_id):
             return
         t0 = time.perf_counter()
         params = self.config.pipeline
@@ -161,13 +156,10 @@ class SamplerService:
             cloud = self.merged(request, frames, clouds, timings)
         except PerceptionError as exc:
             self.bus.report_error(self.keys.capture, str(exc), request.request_id)
+            self._captures.forget(request.request_id)
             return
         cloud.timings_ms["after_last_frame"] = round((time.perf_counter() - t_last) * 1e3, 3)
-        with self._cond:
-            self._sent[request.request_id] = cloud
-            while len(self._sent) > CLOUDS_KEPT:
-                self._sent.popitem(last=False)
-        self._cloud_pub.put(cloud)
+        self._captures.answer(request.request_id, cloud)
         self.captures += 1
         log.info("capture %s: %d frames from the %s in %.0f ms; merged %d points of samples "
                  "%s (counts %s), %.1f ms after the last frame", request.request_id,

@@ -109,6 +109,7 @@ class InspectionSession:
         self._capture = bus.publisher(k.capture, m.CaptureRequest)
         self._profile = bus.publisher(k.profile_request, m.ProfileRequest)
         self._motion = bus.publisher(k.motion_command, m.MotionCommand)
+        self._last_capture: m.CaptureRequest | None = None  # the clusters step re-asks it
 
     # -- plumbing -------------------------------------------------------------------
 
@@ -121,17 +122,15 @@ class InspectionSession:
     def _await(self, step: str, service: str, cls: type[m.Message], request_id: str,
                send: Callable[[], None], resend: bool = True,
                timeout: float | None = None, progress: float = 0.0,
-               since: float | None = None, resend_to_same: bool | None = None,
-               again: Callable[[], None] | None = None) -> Any:
+               since: float | None = None, again: Callable[[], None] | None = None) -> Any:
         """Send, then wait for the result. A process of `service` started since the step
         began (or since `since`: the step that fed it) has lost what it held: the request
         is sent again when that is safe (`resend`; never a motion), else the step fails
         naming it. The same process back after a loss (a router restart, which may have
-        lost the request or its answer) is asked again when that is safe
-        (`resend_to_same`, default `resend`; a motion is, as motion never runs one
-        request twice), else waited for. Asking again calls `again` (default `send`)."""
+        lost the request or its answer) is always asked again: the services answer a
+        request id they have seen with the same answer (`RequestLog`), so nothing is
+        done twice. Asking again calls `again` (default `send`)."""
         since = time.monotonic() if since is None else since
-        resend_to_same = resend if resend_to_same is None else resend_to_same
         again = again or send
         send()
         timeout = timeout or self.config.session.step_timeout_s
@@ -168,15 +167,10 @@ class InspectionSession:
                     since, lost_since, deadline = now, None, now + timeout
                     again()
                 elif alive and lost_since is not None:
-                    lost_since = None
-                    if resend_to_same:
-                        log.warning("[%s] %s is back (the same process); asking again",
-                                    step, service)
-                        deadline = now + timeout
-                        again()
-                    else:
-                        log.warning("[%s] %s is back (the same process); waiting on",
-                                    step, service)
+                    log.warning("[%s] %s is back (the same process); asking again",
+                                step, service)
+                    lost_since, deadline = None, now + timeout
+                    again()
                 if lost_since is not None and now - lost_since > LOST_SERVICE_S:
                     raise StepFailed(step, service, f"service {service} is not running "
                                      f"(gone for {now - lost_since:.0f} s)")
@@ -211,7 +205,7 @@ class InspectionSession:
         self.report("start_pose", f"moving to {start_pose}", 0.05)
         result = self._await("start_pose", "motion", m.MotionResult, cid, lambda: self._motion.put(
             m.MotionCommand(request_id=cid, command="move_to", start_pose=start_pose)),
-            resend=False, resend_to_same=True)
+            resend=False)
         if result.status != "completed":
             raise StepFailed("start_pose", "motion", f"move to {start_pose} {result.status}: "
                              f"{result.reason}")
@@ -241,7 +235,7 @@ class InspectionSession:
         # same profiler back after a loss may have missed the cloud: the sampler sends it
         # again when asked for the same capture.
         clusters = self._await("clusters", "profiler", m.Clusters, rid, lambda: None,
-                               resend=False, since=capture_began, resend_to_same=True,
+                               resend=False, since=capture_began,
                                again=lambda: self._capture.put(self._last_capture))
         self._timed("clusters", t0)
         choices = [{"id": int(i), "points": int(s),
@@ -275,7 +269,7 @@ class InspectionSession:
                                    session_id=self.request_id, iteration=iteration)
         profiles = self._await("profiles", "profiler", m.Profiles, rid,
                                lambda: self._profile.put(request), resend=False,
-                               since=capture_began, resend_to_same=True)
+                               since=capture_began)
         self._timed("profiles", t0)
         n_profiles = len(profiles.axes)
         self.summary["profiles"] = self.summary.get("profiles", 0) + n_profiles
@@ -287,7 +281,7 @@ class InspectionSession:
         # The same targets service back after a loss: the profiles are asked for again,
         # and it answers them with the targets it made, or makes them if it never got them.
         targets = self._await("targets", "targets", m.InspectionTargets, rid, lambda: None,
-                              resend=False, since=requested, resend_to_same=True,
+                              resend=False, since=requested,
                               again=lambda: self._profile.put(request))
         self._timed("targets", t0)
         self.summary["targets"] = len(targets.camera_poses)
@@ -338,7 +332,7 @@ class InspectionSession:
         self.report("execute", f"executing {int(plan.reachable.sum())} targets", 0.75)
         result = self._await("execute", "motion", m.MotionResult, cid, lambda: self._motion.put(
             m.MotionCommand(request_id=cid, command="execute", plan_request_id=plan.request_id)),
-            resend=False, resend_to_same=True, progress=0.8,
+            resend=False, progress=0.8,
             timeout=self.config.session.step_timeout_s + 1.5 * (
                 plan.cycle_time_s / self.config.motion.sim_speed))
         self._timed("execute", t0)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import collections
 import dataclasses
 import logging
 import threading
@@ -12,7 +11,7 @@ import time
 from common import messages as m
 from common.bus import Bus
 from common.config import Config
-from common.service import service_main
+from common.service import RequestLog, service_main
 from services.targets.generate import (TargetError, TargetParams, Targets, plan_targets,
                                        stitch_targets)
 
@@ -26,39 +25,31 @@ class TargetsService:
         self.bus, self.config = bus, config
         TargetParams.from_config(config.pipeline)  # a bad parameter fails at start-up
         self._sessions: dict[str, Targets] = {}  # session_id -> accumulated auto-mode path
-        # The targets sent per request id: profiles that come again (asked for again after a
-        # router restart) get the same targets, and an auto-mode path is not stitched twice.
-        self._sent: collections.OrderedDict[str, m.InspectionTargets] = \
-            collections.OrderedDict()
         self._lock = threading.Lock()
-        self._pub = None
+        self._requests: RequestLog | None = None
 
     def start(self) -> None:
-        self._pub = self.bus.publisher(self.bus.keys.targets, m.InspectionTargets)
+        # Profiles that come again (asked for again after a lost answer) get the same
+        # targets: an auto-mode path is never stitched twice.
+        self._requests = RequestLog("targets", self.bus.publisher(
+            self.bus.keys.targets, m.InspectionTargets).put, MAX_SESSIONS)
         self.bus.subscribe(self.bus.keys.profiles, m.Profiles, self.on_profiles)
 
     def stop(self) -> None:
         """Subscriptions and publishers close with the bus."""
 
     def on_profiles(self, msg: m.Profiles) -> None:
-        with self._lock:
-            again = self._sent.get(msg.request_id)
-        if again is not None:  # profiles sent again: the same targets, never stitched twice
-            log.info("%s again: sending its targets again", msg.request_id)
-            self._pub.put(again)
+        if self._requests.repeated(msg.request_id):
             return
         t0 = time.perf_counter()
         try:
             params = self._params(msg.parameters)
             targets = plan_targets(msg.points, msg.normals, msg.profile_ids, params)
         except (TargetError, ValueError, TypeError) as exc:
-            self.bus.report_error(self.bus.keys.profiles, f"cannot make targets: {exc}",
-                                  msg.request_id)
+            self._reject(msg, f"cannot make targets: {exc}")
             return
         if len(targets) == 0:
-            self.bus.report_error(self.bus.keys.profiles,
-                                  f"no targets left after the filters ({targets.counts})",
-                                  msg.request_id)
+            self._reject(msg, f"no targets left after the filters ({targets.counts})")
             return
         t1 = time.perf_counter()
         counts = targets.counts
@@ -73,14 +64,14 @@ class TargetsService:
             iteration=msg.iteration,
             timings_ms={"targets": 1e3 * (t1 - t0), "stitch": 1e3 * (t2 - t1),
                         "total": 1e3 * (time.perf_counter() - t0)})
-        with self._lock:
-            self._sent[msg.request_id] = out
-            while len(self._sent) > MAX_SESSIONS:
-                self._sent.popitem(last=False)
-        self._pub.put(out)
+        self._requests.answer(msg.request_id, out)
         log.info("%s: %d profile points -> %d new targets, %d in path (%.3f m) in %.1f ms",
                  msg.request_id, counts["profile_points"], counts["targets"], len(targets),
                  out.path_length_m, out.timings_ms["total"])
+
+    def _reject(self, msg: m.Profiles, reason: str) -> None:
+        self.bus.report_error(self.bus.keys.profiles, reason, msg.request_id)
+        self._requests.forget(msg.request_id)
 
     def _params(self, overrides: dict) -> TargetParams:
         """The config's target parameters with the request's overrides of them."""
