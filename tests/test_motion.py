@@ -197,6 +197,24 @@ def test_pause_resume_and_stop_on_the_bus(service) -> None:
     assert again.status == "failed" and "not paused" in again.reason
 
 
+def test_a_motion_command_sent_again_is_never_run_twice(service) -> None:
+    svc, client, cmd, inbox, states = service()
+    repeat = m.MotionCommand(request_id="again-1", command="move_to", start_pose="down_high")
+    cmd.put(repeat)
+    assert wait_until(lambda: svc.arm.state().moving, 3.0)
+    cmd.put(repeat)  # while under way: ignored
+    first = result_of(inbox, "again-1")
+    assert first.status == "completed"
+    moved = sum(1 for s in states.messages() if s.moving)
+    cmd.put(repeat)  # after: the same result once more, and no motion
+    assert wait_until(lambda: sum(isinstance(x, m.MotionResult)
+                                  for x in inbox.find("again-1")) == 2, 5.0)
+    time.sleep(0.3)
+    results = [x for x in inbox.find("again-1") if isinstance(x, m.MotionResult)]
+    assert results[1] == first and len(results) == 2
+    assert sum(1 for s in states.messages() if s.moving) == moved
+
+
 def test_bad_commands_are_answered_and_reported(service) -> None:
     svc, client, cmd, inbox, states = service()
     r = result_of(inbox, command(cmd, command="execute", plan_request_id="nope"))

@@ -200,7 +200,7 @@ def test_capture_to_profiles_over_the_bus_with_debug_stages(make_bus, router):
     config = load_config(overrides=[*_bus_overrides(router), "pipeline.debug=true"], env={})
     frames = list(rendered("default", 3))
     serve_camera(make_bus("camera", config), frames)
-    start_services(make_bus, config)
+    sampler, _ = start_services(make_bus, config)
     session = make_bus("session", config)
     seen = Collector(session)
     debug: list[PointCloud] = []
@@ -216,6 +216,10 @@ def test_capture_to_profiles_over_the_bus_with_debug_stages(make_bus, router):
     assert cloud.kept_samples == direct.kept_samples and cloud.session_id == "s1"
     assert cloud.viewpoint == pytest.approx(frames[0].T_world_camera[:3, 3])
     assert {"depth_to_points", "crop", "select", "merge", "after_last_frame"} <= set(cloud.timings_ms)
+    # Asked for again (its cloud lost to a router restart): the same cloud, no new capture.
+    capture.put(CaptureRequest(request_id="c1", samples=3, session_id="s1", iteration=2))
+    again = seen.wait("cloud", 2)[1]
+    assert np.array_equal(again.points, cloud.points) and sampler.captures == 1
     clusters = seen.wait("clusters")[0]
     assert clusters.selected == [0] and len(clusters.ids) == 1 and clusters.iteration == 2
     request.put(ProfileRequest(request_id="c1", mode="multi-x", session_id="s1", iteration=2))
@@ -265,6 +269,10 @@ def test_degenerate_input_is_reported_never_a_crash(make_bus, router):
                  "is not one of", "spacing", "at least 2", "do not exist (the object has",
                  "sparse: no clusters for request"):
         assert want in text, text
+    # A failed capture is not remembered: asked for again, it is tried (and reported) again.
+    capture.put(CaptureRequest(request_id="blank", samples=1))
+    assert sum("blank: no valid depth" in f"{e.request_id}: {e.reason}"
+               for e in seen.wait("error", 9)) == 2
     # still serving
     request.put(ProfileRequest(request_id="good", mode="centre-x"))
     assert seen.wait("profiles")[0].request_id == "good"

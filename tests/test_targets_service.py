@@ -61,6 +61,12 @@ def test_service_publishes_stitches_and_reports(port, make_bus):
         assert second.iteration == 1 and len(second.camera_poses) == len(joined)
         assert np.allclose(second.camera_poses, joined.camera_poses)
         assert np.array_equal(second.camera_poses[:len(first.camera_poses)], first.camera_poses)
+        # the same profiles again (asked for again after a lost answer): the same targets,
+        # the path not stitched twice
+        pub.put(_profiles("r2", shifted, normals, ids, session_id="s1", iteration=1))
+        assert wait_until(lambda: len(got) == 3, 10), stop_service(proc)
+        assert got[2].encode() == second.encode()
+        got.pop()
 
         # zero-length normals and NaN on the wire are reported, the service keeps going
         bad = normals.copy()
