@@ -431,7 +431,7 @@ def test_an_arm_resting_close_to_the_scene_can_move_away(tmp_path) -> None:
                      "    size: [0.30, 0.45, 0.15]\n    seat_thickness: 0.025\n"
                      "    leg_width: 0.035\n    pose: [0.45, 0.0, 0.0, 0, 0, 0]\n")
     bench = CollisionChecker(load_scene_obstacles(str(scene)))
-    clearance, _ = bench._clearance(poses["front_low"])
+    clearance, _ = bench._clearance(poses["front_low"], 0.01)
     assert 0 < clearance < 0.01  # link 7 rests a few mm above the bench
     assert bench.reason(poses["front_low"]) == ""
     assert bench.segment_reason(poses["front_low"], poses["down_med"]) == ""

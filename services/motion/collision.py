@@ -45,11 +45,11 @@ _SLAB_M = 1.0
 _FINGER_OPENING = 0.04
 # Joint-space spacing of the configurations checked along a move, for self-collisions.
 SEGMENT_STEP_RAD = 0.05
-# Along a move, configurations are checked for this clearance from the scene first, then
-# halves of it near the scene, down to MIN_CLEARANCE_M: closer than that counts as
-# contact, for a target as for a move.
+# Closer to the scene than MIN_CLEARANCE_M counts as contact, for a target as for a move.
+# Along a move, a configuration is checked for the clearance its part of the sweep needs,
+# at most MAX_CLEARANCE_M, then a quarter of that ... down to MIN_CLEARANCE_M.
 MIN_CLEARANCE_M = 0.001
-OBSTACLE_MARGIN_M = 8 * MIN_CLEARANCE_M
+MAX_CLEARANCE_M = 64 * MIN_CLEARANCE_M
 
 
 @dataclass(frozen=True)
@@ -220,7 +220,9 @@ class CollisionChecker:
         self.checks += 1
         full = self._q.copy()
         full[self._arm_index] = q
-        pin.computeCollisions(self.model, self.data, self.geom, self.geom_data, full, first_only)
+        if not pin.computeCollisions(self.model, self.data, self.geom, self.geom_data, full,
+                                     first_only):
+            return []
         out = []
         for k, result in enumerate(self.geom_data.collisionResults):
             if result.isCollision():
@@ -254,11 +256,13 @@ class CollisionChecker:
     def check_many(self, Q: np.ndarray) -> list[str]:
         return [self.reason(q) for q in np.asarray(Q, dtype=float)]
 
-    def _clearance(self, q: np.ndarray) -> tuple[float, str]:
-        """The largest of OBSTACLE_MARGIN_M, half of it, a quarter ... (not below
-        MIN_CLEARANCE_M) that q keeps from the scene, with no self-collision; (0, why)
-        when there is none."""
-        margin = OBSTACLE_MARGIN_M
+    def _clearance(self, q: np.ndarray, wanted: float) -> tuple[float, str]:
+        """The clearance q keeps from the scene, with no self-collision: 1.5 x `wanted` (within
+        MIN_CLEARANCE_M .. MAX_CLEARANCE_M) when q keeps it, else the largest of a quarter
+        of it, a sixteenth ... that q keeps, not below MIN_CLEARANCE_M; (0, why) when there
+        is none. Asking for what the sweep needs keeps both the checks and their margins
+        (a wider margin is a costlier query near a large mesh) small."""
+        margin = min(max(1.5 * wanted, MIN_CLEARANCE_M), MAX_CLEARANCE_M)
         while True:
             reason = self.reason(q, margin)
             if not reason:
@@ -267,7 +271,7 @@ class CollisionChecker:
                 return 0.0, reason
             if margin <= MIN_CLEARANCE_M:
                 return 0.0, self.reason(q, margin=0.0) or reason  # touching, or that close
-            margin /= 2
+            margin = max(margin / 4, MIN_CLEARANCE_M)
 
     def segment_reason(self, q0: np.ndarray, q1: np.ndarray,
                        step_rad: float = SEGMENT_STEP_RAD) -> str:
@@ -291,24 +295,27 @@ class CollisionChecker:
         clears every configuration within c of it in `sweep_m`, so an interval whose
         ends keep c_a and c_b is clear once its sweep is at most c_a + c_b (and, for
         self-collisions, its joint change at most `step_rad`); otherwise its midpoint is
-        checked and both halves in turn. Clearances are OBSTACLE_MARGIN_M halved as
-        needed, so a move may pass close to the scene; closer than MIN_CLEARANCE_M, or
-        starting or ending that close, counts as a collision."""
+        checked, for the clearance that would clear both halves, and both halves in turn.
+        A clearance that is not kept is quartered as needed, so a move may pass close to
+        the scene; closer than MIN_CLEARANCE_M, or starting or ending that close, counts as
+        a collision."""
         q0, q1 = np.asarray(q0, dtype=float), np.asarray(q1, dtype=float)
+        half_sweep = self.sweep_m(q0, q1) / 2
         ends = {}
         for name, q in (("start", q0), ("end", q1)):
             key = q.tobytes()
-            clearance, reason = ends[key] = self._ends.get(key) or self._clearance(q)
+            clearance, reason = ends[key] = self._ends.get(key) or self._clearance(q, half_sweep)
             if not clearance:
                 return f"{reason} at the {name} of the move"
         self._ends = ends
         stack = [(0.0, 1.0, q0, q1, ends[q0.tobytes()][0], ends[q1.tobytes()][0])]
         while stack:
             fa, fb, a, b, ca, cb = stack.pop()
-            if self.sweep_m(a, b) <= ca + cb and np.abs(b - a).max() <= step_rad:
+            sweep = self.sweep_m(a, b)
+            if sweep <= ca + cb and np.abs(b - a).max() <= step_rad:
                 continue
             fc, c = (fa + fb) / 2, (a + b) / 2
-            cc, reason = self._clearance(c)
+            cc, reason = self._clearance(c, sweep / 2 - min(ca, cb))
             if not cc:
                 return f"{reason} on the way ({fc:.0%} of the move)"
             stack += [(fc, fb, c, b, cc, cb), (fa, fc, a, c, ca, cc)]  # left half first
