@@ -3,7 +3,6 @@ and the RealSense backend's failure paths."""
 
 from __future__ import annotations
 
-import importlib.util
 import subprocess
 import sys
 import time
@@ -17,7 +16,11 @@ from common.messages import CameraInfo, CaptureRequest, ErrorReport, JointState,
 from common.robot import ARM_JOINTS, CAMERA_FRAME, PandaModel
 from tests.conftest import ROOT, bus_env, start_service, stop_service, wait_until
 
-HAVE_RS = importlib.util.find_spec("pyrealsense2") is not None
+# Runs a module as `python -m` does, with pyrealsense2 hidden as if it were not installed
+# (the test extra installs it, for the recording tests).
+WITHOUT_RS = ("import runpy, sys; sys.modules['pyrealsense2'] = None; "
+              "sys.argv[0] = 'services.camera'; "
+              "runpy.run_module('services.camera', run_name='__main__', alter_sys=True)")
 
 
 def test_camera_service_streams_follows_joints_and_answers_captures(make_bus, port):
@@ -95,8 +98,8 @@ def test_camera_service_refuses_a_bad_scene(port, tmp_path):
     assert "unknown primitive 'teapot'" in proc.stdout + proc.stderr
 
 
-@pytest.mark.skipif(HAVE_RS, reason="pyrealsense2 is installed")
-def test_realsense_without_pyrealsense2_fails_clearly(port, tmp_path):
+def test_realsense_without_pyrealsense2_fails_clearly(port, monkeypatch):
+    monkeypatch.setitem(sys.modules, "pyrealsense2", None)  # `import` raises ImportError
     from services.camera.cli import main
     from services.camera.realsense import RealSenseCamera, RealSenseError, list_devices
 
@@ -105,10 +108,11 @@ def test_realsense_without_pyrealsense2_fails_clearly(port, tmp_path):
     with pytest.raises(RealSenseError, match="pyrealsense2"):
         RealSenseCamera(Config().camera)
     assert main(["list"]) == 1
-    proc = subprocess.run([sys.executable, "-m", "services.camera", "--backend", "realsense"],
+    proc = subprocess.run([sys.executable, "-c", WITHOUT_RS, "--backend", "realsense"],
                           cwd=ROOT, env=bus_env(port), capture_output=True, text=True,
                           timeout=60)
-    assert proc.returncode == 2 and "pyrealsense2" in proc.stdout + proc.stderr
+    assert proc.returncode == 2
+    assert "pyrealsense2, which is not installed" in proc.stdout + proc.stderr
 
 
 def test_bag_backend_names_a_missing_file(tmp_path):
@@ -119,7 +123,6 @@ def test_bag_backend_names_a_missing_file(tmp_path):
         RealSenseCamera(Config().camera, bag_file=missing)
 
 
-@pytest.mark.skipif(not HAVE_RS, reason="pyrealsense2 is not installed")
 def test_realsense_without_a_device_fails_clearly():
     from services.camera.realsense import RealSenseCamera, RealSenseError, list_devices
 

@@ -23,8 +23,6 @@ import pytest
 
 from conftest import ROOT
 
-franky = pytest.importorskip("franky")
-
 pytestmark = pytest.mark.slow
 
 SIM_READY_S = 60.0

@@ -3,7 +3,7 @@
 Two network namespaces joined by a veth pair stand in for the two machines; every
 service is a Zenoh client of the router on the workcell's address, configured only
 through SURFPATH__BUS__* variables, and an inspection runs end to end across the link.
-Needs root and `ip netns`; skipped otherwise.
+Needs root and `ip netns` (as CI has); fails without them.
 """
 
 from __future__ import annotations
@@ -32,17 +32,14 @@ def _ip(*args: str) -> None:
 
 @pytest.fixture
 def namespaces():
-    if os.geteuid() != 0 or shutil.which("ip") is None:
-        pytest.skip("needs root and iproute2 to create network namespaces")
+    assert os.geteuid() == 0 and shutil.which("ip"), \
+        "network namespaces need root and iproute2 (ip): run the tests as root"
     tag = uuid.uuid4().hex[:6]
     workcell, processing = f"sp-cell-{tag}", f"sp-proc-{tag}"
     created: list[str] = []
     try:
         for ns in (workcell, processing):
-            try:
-                _ip("netns", "add", ns)
-            except subprocess.CalledProcessError as exc:
-                pytest.skip(f"ip netns add fails here: {exc.stderr.decode().strip()}")
+            _ip("netns", "add", ns)
             created.append(ns)
             _ip("-n", ns, "link", "set", "lo", "up")
         _ip("-n", workcell, "link", "add", "veth-cell", "type", "veth", "peer", "name",

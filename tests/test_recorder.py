@@ -219,14 +219,12 @@ def test_unwritable_directory_is_reported_and_recorder_stays_alive(make_bus, por
 @pytest.fixture
 def small_disk(tmp_path: Path):
     """A 4 MB tmpfs of its own, so filling it up disturbs nothing else."""
-    if os.geteuid() != 0:
-        pytest.skip("mounting a small tmpfs needs root")
+    assert os.geteuid() == 0, "mounting a small tmpfs needs root: run the tests as root"
     disk = tmp_path / "disk"
     disk.mkdir()
     done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=4m", "tmpfs", str(disk)],
                           capture_output=True, text=True)
-    if done.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here: {done.stderr.strip()}")
+    assert done.returncode == 0, f"cannot mount a tmpfs here: {done.stderr.strip()}"
     yield disk
     subprocess.run(["umount", "-l", str(disk)], check=True)
 

@@ -17,6 +17,8 @@ from common.bus import Bus
 from common.config import Config, load_config
 from common.scene import load_scene
 from conftest import ROOT, bus_overrides
+from services.camera.realsense import RealSenseCamera, RealSenseError
+from services.camera.rs_recording import write_recording
 from services.camera.service import CameraService
 from services.camera.sim import SimulatedCamera
 from services.motion.service import MotionService
@@ -25,10 +27,6 @@ from services.sampler.service import SamplerService
 from services.session.client import run_session
 from services.session.service import SessionService
 from services.targets.service import TargetsService
-
-pytest.importorskip("pyrealsense2")
-from services.camera.realsense import RealSenseCamera, RealSenseError
-from services.camera.rs_recording import write_recording
 
 SMALL = ["camera.width=320", "camera.height=240"]
 

@@ -6,7 +6,6 @@ localhost signed by it. A client that trusts another CA cannot join.
 
 from __future__ import annotations
 
-import shutil
 import subprocess
 import threading
 import time
@@ -18,8 +17,6 @@ from common import messages as m
 from common.bus import Bus, BusError, run_router
 from common.config import load_config
 from conftest import free_port, wait_until
-
-pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl not installed")
 
 
 def _openssl(*args: str, cwd: Path) -> None:

@@ -157,9 +157,8 @@ def test_palette_separates_ids_and_greys_noise() -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(not CHROMIUM.exists(), reason="Debian chromium is not installed")
 def test_web_viewer_draws_the_recorded_session(recorded_session: Path, tmp_path: Path) -> None:
-    pytest.importorskip("playwright.sync_api")
+    assert CHROMIUM.exists(), f"no {CHROMIUM}: ./run test installs Debian's chromium"
     from PIL import Image
 
     rrd = tmp_path / "session.rrd"
