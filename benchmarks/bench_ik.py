@@ -43,8 +43,10 @@ from services.targets.generate import TargetParams, plan_targets
 DEMO = ("multi-x", 5)  # the demo's mode and samples: a path of a few hundred targets
 
 
-def scene_targets(config: Config, scene_name: str, mode: str, samples: int) -> np.ndarray:
-    """(N, 7) camera poses of the targets the pipeline plans for a scene at its start pose."""
+def scene_targets(config: Config, scene_name: str, mode: str,
+                  samples: int) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 7) camera poses of the targets the pipeline plans for a scene at its start pose,
+    and (N,) the profile each belongs to."""
     from services.camera.sim import SimulatedCamera
 
     scene = load_scene(scene_name)
@@ -66,11 +68,13 @@ def scene_targets(config: Config, scene_name: str, mode: str, samples: int) -> n
     targets = plan_targets(points, normals, ids, TargetParams.from_config(params))
     if len(targets) < 2:
         raise RuntimeError(f"scene {scene_name}: {len(targets)} targets in mode {mode}")
-    return targets.camera_poses
+    return targets.camera_poses, targets.profile_ids
 
 
-def plan_figures(config: Config, scene_name: str, poses: np.ndarray, repeats: int) -> dict:
-    """Plan `poses` from the scene's start pose as the motion service does, `repeats` times."""
+def plan_figures(config: Config, scene_name: str, poses: np.ndarray, profile_ids: np.ndarray,
+                 repeats: int) -> dict:
+    """Plan `poses` (of profiles `profile_ids`) from the scene's start pose as the motion
+    service does, `repeats` times."""
     motion = config.motion
     checker = CollisionChecker(load_scene_obstacles(scene_name)) if motion.check_collisions \
         else None
@@ -82,7 +86,7 @@ def plan_figures(config: Config, scene_name: str, poses: np.ndarray, repeats: in
         t0 = time.perf_counter()
         planned = plan_path(solver, f"bench-{i}", poses, q_start, limits, "camera",
                             motion.free_roll, motion.unreachable_policy,
-                            config.pipeline.tgt_motion_delay)
+                            config.pipeline.tgt_motion_delay, profile_ids)
         return time.perf_counter() - t0, planned
 
     cold_s, planned = once(-1)
@@ -200,12 +204,12 @@ def run(quick: bool = False) -> dict:
     scene = config.camera.scene
     repeats = 3 if quick else 10
     mode, samples = config.pipeline.profile_mode, config.pipeline.samples
-    default = plan_figures(config, scene, scene_targets(config, scene, mode, samples), repeats)
+    default = plan_figures(config, scene, *scene_targets(config, scene, mode, samples), repeats)
     figures: dict = {"scene": scene, "default": {"mode": mode, "samples": samples, **default}}
     if not quick:
         demo = scene_targets(config, scene, *DEMO)
         figures["demo_mode"] = {"mode": DEMO[0], "samples": DEMO[1],
-                                **plan_figures(config, scene, demo, max(3, repeats // 2))}
+                                **plan_figures(config, scene, *demo, max(3, repeats // 2))}
     figures["ik_only_detail"] = ik_only_figures(config, quick)
     # Headlines for benchmarks/run_all.py
     figures["plan_targets_per_s"] = default["targets_per_s_median"]
