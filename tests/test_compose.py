@@ -13,9 +13,11 @@ from services.session.up import (
     ComposeError,
     left_out,
     load_compose,
+    plan,
     select,
     start_order,
     supervisord_conf,
+    up_parser,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -99,3 +101,18 @@ def test_only_the_processing_services_leave_out_the_camera(tmp_path: Path):
     conf = supervisord_conf(chosen, tmp_path)
     assert "[program:camera]" not in conf and "[program:sampler]" in conf
     assert "camera" in left_out(chosen)
+
+
+def test_up_only_says_which_dependencies_it_leaves_out():
+    """What `surfpath up --only sampler` logs before it starts anything: the sampler
+    alone, and that the camera and the router it depends on are not started."""
+    services, lines = plan(up_parser().parse_args(["--only", "sampler"]))
+    assert set(services) == {"sampler"}
+    assert lines[0].startswith("starting 1 services from ") and lines[0].endswith(": sampler")
+    assert sorted(lines[1:]) == [
+        "not starting camera, which sampler depends on (left out by --only)",
+        "not starting router, which sampler depends on (left out by --only)"]
+    _, lines = plan(up_parser().parse_args(["--only", "sampler", "profiler", "router"]))
+    assert lines[1:] == ["not starting camera, which sampler depends on (left out by --only)"]
+    _, lines = plan(up_parser().parse_args(["--only", "sampler", "session"]))
+    assert "not starting camera, which sampler, session depend on (left out by --only)" in lines

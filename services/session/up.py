@@ -281,16 +281,33 @@ def _parser(prog: str) -> argparse.ArgumentParser:
     return parser
 
 
-@command("surfpath up", (ComposeError,))
-def main(argv: list[str] | None = None) -> int:
+def up_parser() -> argparse.ArgumentParser:
     parser = _parser("surfpath up")
     parser.add_argument("--viewer", action="store_true", help="also start the Rerun viewer")
     parser.add_argument("--only", nargs="+", metavar="SERVICE", help="start only these")
     parser.add_argument("--ready-timeout", type=float, default=60.0)
-    args = parser.parse_args(argv)
+    return parser
+
+
+def plan(args: argparse.Namespace) -> tuple[dict[str, ComposeService], list[str]]:
+    """The services `surfpath up` starts for its arguments, and what it says before it
+    starts them: their order, and each dependency `--only` leaves out (a user sees why a
+    service waits for one that is not there)."""
+    services = select(load_compose(args.file), ["viewer"] if args.viewer else [], args.only)
+    lines = [f"starting {len(services)} services from {args.file}: "
+             f"{', '.join(start_order(services))}"]
+    for dep, users in left_out(services).items():
+        lines.append(f"not starting {dep}, which {', '.join(users)} "
+                     f"depend{'s' if len(users) == 1 else ''} on (left out by --only)")
+    return services, lines
+
+
+@command("surfpath up", (ComposeError,))
+def main(argv: list[str] | None = None) -> int:
+    args = up_parser().parse_args(argv)
     log = setup_logging("up")
     config = config_from_args(args)
-    services = select(load_compose(args.file), ["viewer"] if args.viewer else [], args.only)
+    services, lines = plan(args)
     extra = {**bus_env_for(config), **override_env(args.config, args.overrides)}
     stack = Stack(services, extra)
     stopping = False
@@ -301,11 +318,8 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
-    log.info("starting %d services from %s: %s", len(services), args.file,
-             ", ".join(start_order(services)))
-    for dep, users in left_out(services).items():
-        log.info("not starting %s, which %s depend%s on (left out by --only)", dep,
-                 ", ".join(users), "s" if len(users) == 1 else "")
+    for line in lines:
+        log.info(line)
     stack.start()
     with Bus(config, "up") as bus:
         t0 = time.monotonic()
