@@ -289,6 +289,33 @@ def test_a_truncated_copy_keeps_the_steps_of_its_complete_chunks(recordings, tmp
             if capture.cloud is not None:
                 assert np.array_equal(capture.cloud.points, same.cloud.points)
             assert not capture.missing_inputs(KEYS)  # frames come before the cloud
+    # Most of the file is the camera stream, so no fraction reliably cuts a step: this
+    # copy ends inside the chunk of the IK plan, as a recorder killed while writing it.
+    cut = cut_copy(recordings.whole, tmp_path / "plan", KEYS.motion_plan)
+    run, report = regress(cut, tmp_path)
+    assert run.returncode == 0, run.stdout + run.stderr
+    assert "is truncated" in run.stdout and report["truncated"]
+    assert outcomes(report) == {**{s: "same" for s in STEPS - {"ik centre-x"}},
+                                "ik centre-x": "not recorded"}
+    assert (f"not compared, their outputs are not in the recording (it ends before them, "
+            f"or they were not recorded): ik centre-x {step.request_id}") in run.stdout
+
+
+def cut_copy(path: Path, directory: Path, stop: str) -> Path:
+    """A copy of a recording that ends inside the chunk holding the first message on
+    `stop` (a recorder killed while writing it)."""
+    rec = McapRecorder(directory, KEYS)
+    for msg in RecordingReader(path):
+        if msg.key == stop:
+            rec.flush_if_due(force=True)
+            complete = rec.current_path.stat().st_size
+            rec.write(msg.key, msg.payload, msg.publish_time_ns, msg.log_time_ns)
+            break
+        rec.write(msg.key, msg.payload, msg.publish_time_ns, msg.log_time_ns)
+    rec.close()
+    (copy,) = rec.stats.files
+    copy.write_bytes(copy.read_bytes()[: complete + 16])
+    return copy
 
 
 def test_bad_input_is_named_before_any_service_starts(tmp_path, capsys):
