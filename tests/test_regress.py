@@ -301,15 +301,39 @@ def test_a_truncated_copy_keeps_the_steps_of_its_complete_chunks(recordings, tmp
             f"or they were not recorded): ik centre-x {step.request_id}") in run.stdout
 
 
-def cut_copy(path: Path, directory: Path, stop: str) -> Path:
+def test_profiles_whose_request_is_cut_off_are_named_not_dropped(recordings, tmp_path):
+    """The recorder writes what reaches it first first, so a profile request can follow
+    its profiles; a file cut between them has the answer without the question."""
+    cut = cut_copy(recordings.whole, tmp_path, KEYS.targets, held=KEYS.profile_request)
+    (step,) = read_steps(cut).captures
+    assert step.profiles == [] and [p.mode for p in step.unrequested] == ["centre-x"]
+    assert step.recorded_outputs and not step.missing_inputs(KEYS)
+    run, report = regress(cut, tmp_path)
+    assert run.returncode == 2, run.stdout + run.stderr
+    assert outcomes(report) == {"capture": "same", "clusters": "same",
+                                "profiles centre-x": "missing input"}
+    (row,) = [r for r in report["rows"] if r["step"] == "profiles centre-x"]
+    assert row["quantity"] == "profile request" and row["new"] == "not compared"
+    assert row["recorded"] == f"{len(step.unrequested[0].points)} profile points, no request"
+    assert (f"cannot regress: the recording lacks the inputs of profiles centre-x "
+            f"{step.request_id}") in run.stdout
+
+
+def cut_copy(path: Path, directory: Path, stop: str, held: str | None = None) -> Path:
     """A copy of a recording that ends inside the chunk holding the first message on
-    `stop` (a recorder killed while writing it)."""
+    `stop` (a recorder killed while writing it); messages on `held` are moved into that
+    chunk, so the copy lacks them too."""
     rec = McapRecorder(directory, KEYS)
+    later = []
     for msg in RecordingReader(path):
+        if msg.key == held:
+            later.append(msg)
+            continue
         if msg.key == stop:
             rec.flush_if_due(force=True)
             complete = rec.current_path.stat().st_size
-            rec.write(msg.key, msg.payload, msg.publish_time_ns, msg.log_time_ns)
+            for kept in (*later, msg):
+                rec.write(kept.key, kept.payload, kept.publish_time_ns, kept.log_time_ns)
             break
         rec.write(msg.key, msg.payload, msg.publish_time_ns, msg.log_time_ns)
     rec.close()

@@ -13,7 +13,8 @@ recorded capture, in recorded order and as fast as the services answer, it
   `motion/ik` for the targets the recorded query held (an auto-mode iteration: those
   it added): the new plan's reachability.
 Recorded and new outputs are compared with `services.recorder.compare`; a step the
-recording ends before (a killed recorder) is listed as not recorded.
+recording ends before (a killed recorder) is listed as not recorded, profiles whose
+request it lacks (cut between them) as missing their input.
 
 Exit code 0: every compared step agrees; 1: some step differs or failed; 2: the
 recording cannot be regressed (not a recording, no capture, inputs missing).
@@ -94,6 +95,7 @@ class Regression:
         out = Outcome()
         for step in self.recorded.captures:
             self.capture(step, out)
+            out.rows += unrequested_rows(step)
         return out
 
     def _wait(self, cls: type[m.Message], request_id: str, what: str) -> m.Message:
@@ -216,6 +218,19 @@ class Regression:
             raise StepError(f"moving the arm to the recorded IK start: {result.status} "
                             f"{result.reason}")
         self.arm_q = np.asarray(q, float)
+
+
+def unrequested_rows(step: CaptureStep) -> list[c.Row]:
+    """A row per recorded profiles answer whose request is not on file: its input is
+    missing, so it is not compared (and not dropped silently)."""
+    rows = []
+    for p in step.unrequested:
+        log.warning("profiles %s (%s): missing the profile request (not on file)",
+                    step.request_id, p.mode)
+        rows.append(c.Row(step.request_id, f"profiles {p.mode}", "profile request",
+                          f"{len(p.points)} profile points, no request", "not compared",
+                          status=c.MISSING_INPUT))
+    return rows
 
 
 def _count(msg: m.Message | None) -> str:

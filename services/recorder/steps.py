@@ -51,6 +51,9 @@ class CaptureStep:
     clusters: m.Clusters | None = None
     profiles: list[ProfileStep] = field(default_factory=list)
     errors: list[m.ErrorReport] = field(default_factory=list)
+    # Profiles on file without their request: a file cut after the profiles and before
+    # the request the recorder got later. They cannot be asked for again.
+    unrequested: list[m.Profiles] = field(default_factory=list)
 
     @property
     def request_id(self) -> str:
@@ -59,7 +62,7 @@ class CaptureStep:
     @property
     def recorded_outputs(self) -> bool:
         """Whether anything the capture led to is on file (a cut-off capture has none)."""
-        return (self.cloud is not None or self.clusters is not None
+        return (self.cloud is not None or self.clusters is not None or bool(self.unrequested)
                 or any(p.profiles is not None for p in self.profiles))
 
     def missing_inputs(self, keys: Keys) -> str:
@@ -102,7 +105,8 @@ def read_steps(path: str | Path, keys: Keys = Keys()) -> RecordedSession:
     sent them, but not those of different services (a profile request may be on file
     after the profiles it led to). So each kind is collected per request id and matched
     by its index: the k-th profiles answer the k-th request, the k-th targets are made
-    from the k-th profiles, the k-th plan checks the k-th targets. Joint states and plans
+    from the k-th profiles, the k-th plan checks the k-th targets (profiles beyond the
+    last request are kept as `unrequested`). Joint states and plans
     both come from the motion service, so the last joint state before a plan is the one
     its IK started from."""
     k = keys
@@ -153,6 +157,7 @@ def _step(entry: _ByRequest) -> CaptureStep:
         if ps.targets is not None and i < len(entry.plans):
             ps.plan, ps.seed = entry.plans[i]
         step.profiles.append(ps)
+    step.unrequested = entry.profiles[len(entry.requests):]
     return step
 
 
