@@ -102,6 +102,30 @@ def test_demo_command_runs_a_full_inspection(tmp_path: Path):
                              str(rrd)], capture_output=True, text=True, timeout=120,
                             env={**os.environ, "RERUN_ANALYTICS": "0"})
     assert verify.returncode == 0, verify.stdout + verify.stderr
+    # The demo's recording is a regression test of its own: bit for bit with the
+    # parameters it ran with, and a coarser spacing changes its profile and target counts
+    # (each regress starts the processing services again: about 9 s).
+    run, report = _regress(next(out.glob("*.mcap")), tmp_path / "same.json")
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    assert {s["outcome"] for s in report["steps"]} == {"same"} and len(report["steps"]) == 5
+    assert max(r["diff"] for r in report["rows"] if r["diff"] is not None) == 0.0
+    run, report = _regress(next(out.glob("*.mcap")), tmp_path / "coarse.json",
+                           "--set", "pipeline.spacing=0.02")
+    assert run.returncode == 1, run.stdout[-3000:] + run.stderr[-3000:]
+    rows = {(r["step"], r["quantity"]): r for r in report["rows"]}
+    points = rows[("profiles multi-x", "profile points")]
+    targets = rows[("targets multi-x", "targets")]
+    assert int(points["new"]) < int(points["recorded"])
+    assert int(targets["new"]) < int(targets["recorded"])
+    assert f"profile points: recorded {points['recorded']}, new {points['new']}" in run.stdout
+    assert f"targets: recorded {targets['recorded']}, new {targets['new']}" in run.stdout
+
+
+def _regress(mcap: Path, report: Path, *args: str) -> tuple[subprocess.CompletedProcess, dict]:
+    run = subprocess.run([sys.executable, "-m", "common.cli", "regress", str(mcap), "--json",
+                          str(report), *args], cwd=ROOT, capture_output=True, text=True,
+                         timeout=120, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    return run, (json.loads(report.read_text()) if report.exists() else {})
 
 
 def test_session_on_a_second_scene_and_recovery_from_a_killed_service(stack_factory,
