@@ -196,8 +196,11 @@ def fit_surface(points: np.ndarray, viewpoint: np.ndarray, radius: float, max_nn
     dist, idx = cKDTree(points).query(points, k=k, distance_upper_bound=radius)
     dist, idx = dist.reshape(n, k), idx.reshape(n, k)
     w = np.ones(n) if weights is None else np.asarray(weights, dtype=np.float64)
-    fits = [_fit_at(points, toward, dist <= scale * radius, np.where(np.isfinite(dist), idx, 0),
-                    w, fit) for scale in SCALES]
+    idx = np.where(np.isfinite(dist), idx, 0)
+    offsets = points[idx] - points[:, None, :]  # (n, k, 3) neighbours about the point, once
+    w_idx = w[idx]
+    fits = [_fit_at(points, toward, offsets, np.where(dist <= scale * radius, w_idx, 0.0), fit)
+            for scale in SCALES]
     residuals = np.stack([f[2] for f in fits])  # (scales, n), NaN where too few points
     floor = np.where(np.isnan(residuals), np.inf, residuals).min(axis=0)
     chosen = np.full(n, -1)
@@ -215,25 +218,27 @@ SCALES = (1.0, 0.75, 0.55, 0.4)  # neighbourhood radii tried, as shares of norma
 SCALE_RESIDUAL = 2.0  # a scale is kept while its residual variance is within this factor
 
 
-def _fit_at(points: np.ndarray, toward: np.ndarray, found: np.ndarray, idx: np.ndarray,
-            w: np.ndarray, fit: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _fit_at(points: np.ndarray, toward: np.ndarray, offsets: np.ndarray, w_nb: np.ndarray,
+            fit: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One scale of `fit_surface`: (points on the fit, unit normals facing the camera,
-    residual variance of the fit per point, NaN where fewer than three neighbours)."""
-    w_nb = np.where(found, w[idx], 0.0)
-    nb = points[idx]
+    residual variance of the fit per point, NaN where fewer than three neighbours), from
+    the neighbours' `offsets` from each point and their weights `w_nb` (0: not in this
+    scale's neighbourhood). Sums over neighbours are batched matrix products, which run
+    in BLAS where einsum over three operands does not."""
     total = np.maximum(w_nb.sum(axis=1), 1e-30)
-    mean = np.einsum("nk,nkj->nj", w_nb, nb) / total[:, None]
-    d = nb - mean[:, None, :]
-    cov = np.einsum("nk,nki,nkj->nij", w_nb, d, d)
+    centroid = (w_nb[:, None, :] @ offsets)[:, 0, :] / total[:, None]  # about the point
+    weighted = offsets * w_nb[:, :, None]
+    cov = weighted.transpose(0, 2, 1) @ offsets - total[:, None, None] * (
+        centroid[:, :, None] * centroid[:, None, :])
     values, frames = np.linalg.eigh(cov)  # columns by ascending eigenvalue: flattest first
-    normals = frames[:, :, 0]
+    normals = frames[:, :, 0].copy()
     # the plane through the weighted centroid: the point's height above it, along e0
-    height = -np.einsum("nj,nj->n", points - mean, frames[:, :, 0])
-    count = found.sum(axis=1)
-    rss = values[:, 0].copy()
+    height = np.einsum("nj,nj->n", centroid, frames[:, :, 0])
+    count = (w_nb > 0).sum(axis=1)
+    rss = np.maximum(values[:, 0], 0.0)
     free = count - 3.0  # a plane has three parameters
     if fit == "quadric":
-        normals, height, rss, quadric = _quadric_normals(points, nb, w_nb, frames, height)
+        normals, height, rss, quadric = _quadric_normals(offsets, w_nb, frames, height)
         free = np.where(quadric, count - 6.0, free)
     lonely = count < 3  # no plane through fewer than three points: face the camera
     normals[lonely] = toward[lonely]
@@ -252,8 +257,8 @@ QUADRIC_MIN_NEIGHBOURS = 10  # six coefficients: fewer points leave the fit loos
 QUADRIC_GAIN = 0.5  # the quadric must halve the plane's residual to count as curvature
 
 
-def _quadric_normals(points: np.ndarray, nb: np.ndarray, w_nb: np.ndarray,
-                     frames: np.ndarray, plane_height: np.ndarray
+def _quadric_normals(offsets: np.ndarray, w_nb: np.ndarray, frames: np.ndarray,
+                     plane_height: np.ndarray
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Normals of a weighted local quadric h = a u^2 + b uv + c v^2 + d u + e v + f, fitted
     in each point's PCA frame (h along the plane normal) and differentiated at the point
@@ -261,23 +266,22 @@ def _quadric_normals(points: np.ndarray, nb: np.ndarray, w_nb: np.ndarray,
     whether the quadric was kept. A plane fit gives the normal at the neighbourhood's
     centroid: on a curved surface, and wherever the neighbourhood is one-sided (an edge
     of the object), that is not the normal at the point."""
-    d = nb - points[:, None, :]
-    u = np.einsum("nkj,nj->nk", d, frames[:, :, 2])
-    v = np.einsum("nkj,nj->nk", d, frames[:, :, 1])
-    h = np.einsum("nkj,nj->nk", d, frames[:, :, 0])
+    local = offsets @ frames  # (n, k, 3): h along e0, v along e1, u along e2
+    h, v, u = local[:, :, 0], local[:, :, 1], local[:, :, 2]
     A = np.stack([u * u, u * v, v * v, u, v, np.ones_like(u)], axis=2)
-    AtW = A * w_nb[:, :, None]
-    M = np.einsum("nki,nkj->nij", AtW, A)
-    rhs = np.einsum("nki,nk->ni", AtW, h)
+    AtW = (A * w_nb[:, :, None]).transpose(0, 2, 1)
+    M = AtW @ A
+    rhs = AtW @ h[:, :, None]
     scale = np.trace(M, axis1=1, axis2=2)[:, None, None] / 6.0
     M += 1e-9 * np.maximum(scale, 1e-30) * np.eye(6)  # keeps a degenerate fit solvable
-    coef = np.linalg.solve(M, rhs[:, :, None])[:, :, 0]
+    coef = np.linalg.solve(M, rhs)[:, :, 0]
     normals = frames[:, :, 0] - coef[:, 3:4] * frames[:, :, 2] - coef[:, 4:5] * frames[:, :, 1]
     # keep the plane where the curvature terms explain little more than noise does: on a
     # flat patch the three extra coefficients only fit the noise and tilt the normal
-    h0 = h - np.einsum("nk,nk->n", w_nb, h)[:, None] / np.maximum(w_nb.sum(axis=1), 1e-30)[:, None]
+    total = np.maximum(w_nb.sum(axis=1), 1e-30)
+    h0 = h - np.einsum("nk,nk->n", w_nb, h)[:, None] / total[:, None]
     plane_rss = np.einsum("nk,nk->n", w_nb, h0 * h0)
-    residual = h - np.einsum("nki,ni->nk", A, coef)
+    residual = h - (A @ coef[:, :, None])[:, :, 0]
     quadric_rss = np.einsum("nk,nk->n", w_nb, residual * residual)
     flat = quadric_rss > QUADRIC_GAIN * plane_rss
     loose = (w_nb > 0).sum(axis=1) < QUADRIC_MIN_NEIGHBOURS
