@@ -199,8 +199,13 @@ def fit_surface(points: np.ndarray, viewpoint: np.ndarray, radius: float, max_nn
     idx = np.where(np.isfinite(dist), idx, 0)
     offsets = points[idx] - points[:, None, :]  # (n, k, 3) neighbours about the point, once
     w_idx = w[idx]
-    fits = [_fit_at(points, toward, offsets, np.where(dist <= scale * radius, w_idx, 0.0), fit)
-            for scale in SCALES]
+    fits = []
+    for scale in SCALES:
+        inside = dist <= scale * radius
+        # neighbours come nearest first: a smaller scale needs only the first columns
+        width = max(int(inside.sum(axis=1).max()), 1)
+        fits.append(_fit_at(points, toward, offsets[:, :width],
+                            np.where(inside[:, :width], w_idx[:, :width], 0.0), fit))
     residuals = np.stack([f[2] for f in fits])  # (scales, n), NaN where too few points
     floor = np.where(np.isnan(residuals), np.inf, residuals).min(axis=0)
     chosen = np.full(n, -1)
