@@ -9,6 +9,7 @@ import time
 
 import numpy as np
 import pytest
+import zenoh
 
 from common.bus import BusError
 from common.config import Config
@@ -63,6 +64,17 @@ def test_camera_service_streams_follows_joints_and_answers_captures(make_bus, po
         assert [f.seq for f in got] == list(range(got[0].seq, got[0].seq + 4))
         np.testing.assert_allclose(np.diff([f.stamp for f in got]), 1 / 30.0, atol=1e-6)
         assert got[0].stamp > sent - 0.5
+
+        # ... each answered as soon as it is rendered, not all after the last
+        arrived = []
+        for reply in bus.session.get(keys.camera_frames_query("d435"),
+                                     payload=CaptureRequest(request_id="cap-2",
+                                                            samples=6).encode(), timeout=20,
+                                     consolidation=zenoh.ConsolidationMode.NONE):
+            arrived.append(time.monotonic())
+            assert reply.ok is not None
+        assert len(arrived) == 6
+        assert arrived[-1] - arrived[0] > 3 / 30.0, np.diff(arrived)
 
         # the camera pose follows a published joint state
         q = np.array(config.start_poses["down_high"].joints)

@@ -4,17 +4,19 @@ One render thread owns the backend (a RaycastingScene is not thread-safe): it re
 at `camera.fps` on a fixed clock, so frame k is stamped start + k / fps whatever the
 render time, publishes on a stream publisher that drops under congestion (a slow
 subscriber never slows it), and hands fresh frames to pending captures. A capture query
-(CaptureRequest) waits for the next `samples` frames, which have consecutive seq numbers
-and stamps 1/fps apart.
+(CaptureRequest) is answered with the next `samples` frames, which have consecutive seq
+numbers and stamps 1/fps apart, each as soon as it is rendered: the sampler turns a frame
+into points while the next is rendered, instead of all of them after the last.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import queue
 import threading
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -56,8 +58,8 @@ def joint_positions(msg: JointState) -> np.ndarray:
 @dataclass
 class _Capture:
     samples: int
-    frames: list[RgbdFrame] = field(default_factory=list)
-    done: threading.Event = field(default_factory=threading.Event)
+    frames: queue.SimpleQueue[RgbdFrame] = field(default_factory=queue.SimpleQueue)
+    delivered: int = 0
 
 
 class CameraService:
@@ -107,27 +109,37 @@ class CameraService:
     def _on_capture(self, request: CaptureRequest) -> Iterable[RgbdFrame]:
         if request.samples > MAX_SAMPLES:
             raise ValueError(f"CaptureRequest.samples: {request.samples} is above {MAX_SAMPLES}")
-        capture = _Capture(request.samples)
+        return self._frames_of(request, _Capture(request.samples))
+
+    def _frames_of(self, request: CaptureRequest, capture: _Capture) -> Iterator[RgbdFrame]:
         with self._captures_lock:
             self._captures.append(capture)
-        timeout = request.samples / self.fps + 10.0
-        if not capture.done.wait(timeout):
+        first = None
+        try:
+            for got in range(request.samples):
+                # the first frame may wait for the render clock, a later one one period
+                timeout = (1 if got else request.samples) / self.fps + 10.0
+                try:
+                    frame = capture.frames.get(timeout=timeout)
+                except queue.Empty:
+                    raise TimeoutError(f"{got} of {request.samples} frames; no frame within "
+                                       f"{timeout:.1f} s") from None
+                first = frame.seq if first is None else first
+                yield frame
+        finally:
             with self._captures_lock:
                 if capture in self._captures:
                     self._captures.remove(capture)
-            raise TimeoutError(f"{len(capture.frames)} of {request.samples} frames within "
-                               f"{timeout:.1f} s")
         log.info("capture %s: %d frames, seq %d..%d", request.request_id, request.samples,
-                 capture.frames[0].seq, capture.frames[-1].seq)
-        return capture.frames
+                 first, frame.seq)
 
     def _deliver(self, frame: RgbdFrame) -> None:
         with self._captures_lock:
             for capture in list(self._captures):
-                capture.frames.append(frame)
-                if len(capture.frames) >= capture.samples:
+                capture.frames.put(frame)
+                capture.delivered += 1
+                if capture.delivered >= capture.samples:
                     self._captures.remove(capture)
-                    capture.done.set()
 
     def _run(self) -> None:
         period = 1.0 / self.fps
