@@ -14,6 +14,7 @@ line `--set section.key=value`. Values in overrides are parsed as TOML literals
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import tomllib
 import typing
@@ -153,10 +154,31 @@ class SamplerConfig:
                                     doc="wait this long for a capture's frames on the stream")
 
 
+# The original's D435 mount (common/robot.py DEFAULT_CAMERA_MOUNT, which this must equal).
+_CAMERA_MOUNT = [0.0575, -0.0325, -0.035, 0.0, 0.0, 1.5707963267948966]
+
+
 @dataclass
 class RobotConfig:
     model: str = param("panda", choices=("panda", "fr3"),
                        doc="the arm, for IK, collision checks and the camera's kinematics")
+    camera_mount: list[float] = param(_CAMERA_MOUNT, doc="the camera's colour optical frame "
+                                      "(z out of the lens, x right, y down the image) in the "
+                                      "hand frame panda_hand: x y z (m), roll pitch yaw (URDF "
+                                      "fixed-axis rpy, rad); default the original's D435 mount; "
+                                      "surfpath calibrate hand-eye measures it")
+
+    def __post_init__(self) -> None:
+        mount = self.camera_mount
+        if len(mount) != 6:
+            raise ConfigError(f"robot.camera_mount: expected 6 numbers [x, y, z, roll, pitch, "
+                              f"yaw], got {len(mount)}")
+        if any(abs(v) > 1.0 for v in mount[:3]):
+            raise ConfigError(f"robot.camera_mount: the camera is more than 1 m from the hand "
+                              f"({mount[:3]})")
+        if any(not abs(v) <= 2 * math.pi for v in mount[3:]):
+            raise ConfigError(f"robot.camera_mount: angles must be within +-2 pi rad, got "
+                              f"{mount[3:]}")
 
 
 @dataclass

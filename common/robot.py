@@ -16,8 +16,16 @@ simulation is added as fixed frames, the same on both hands:
 Depth is aligned to colour, so the camera pose of a frame is the colour optical frame
 (`CAMERA_FRAME`): z along the optical axis, x right, y down in the image.
 
+The mount is a config value, `robot.camera_mount` = [x, y, z, roll, pitch, yaw]: the colour
+optical frame in the hand (`panda_hand`) frame, metres and URDF rpy radians (measured by
+`surfpath calibrate hand-eye`). Its default, `DEFAULT_CAMERA_MOUNT`, is the chain above
+(to 4e-16); given exactly, the chain itself is used, so every figure at the default is the
+one it was before the mount became configurable. Another mount moves the whole camera
+(its screw frame, so the collision box too) rigidly with the colour optical frame.
+
 A process drives one arm: `select_model` (called by every service at start-up with
-`robot.model`) sets the model that the functions and `PandaModel` use by default.
+`robot.model` and `robot.camera_mount`) sets the model and mount that the functions and
+`PandaModel` use by default.
 """
 
 from __future__ import annotations
@@ -27,11 +35,15 @@ import hashlib
 import re
 import sys
 import tempfile
+import warnings
 import xml.etree.ElementTree as ET
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from common.geometry import rpy_matrix, transform
 
@@ -48,7 +60,10 @@ JERK_LIMITS = np.array([7500.0, 3750.0, 5000.0, 6250.0, 7500.0, 10000.0, 10000.0
 
 MODELS = ("panda", "fr3")
 FR3_DIR = Path(__file__).resolve().parent / "robots" / "fr3"
-_selected = ["panda"]
+# x y z (m), roll pitch yaw (rad) of the colour optical frame in the hand frame
+Mount = tuple[float, float, float, float, float, float]
+DEFAULT_CAMERA_MOUNT: Mount = (0.0575, -0.0325, -0.035, 0.0, 0.0, np.pi / 2)
+_selected: dict[str, Any] = {"model": "panda", "mount": DEFAULT_CAMERA_MOUNT}
 
 _CAMERA_FRAMES = (
     # name, parent, xyz, rpy
@@ -64,18 +79,34 @@ class RobotModelError(RuntimeError):
     """The arm's description could not be found or loaded."""
 
 
-def select_model(model: str) -> None:
-    """Make `model` ("panda" or "fr3") this process's arm."""
+def select_model(model: str, camera_mount: Sequence[float] = DEFAULT_CAMERA_MOUNT) -> None:
+    """Make `model` ("panda" or "fr3") with the camera at `camera_mount` this process's arm."""
     _check_model(model)
-    _selected[0] = model
+    mount = _check_mount(camera_mount)
+    _selected["model"] = model
+    _selected["mount"] = mount
 
 
 def selected_model() -> str:
-    return _selected[0]
+    model: str = _selected["model"]
+    return model
+
+
+def selected_mount() -> Mount:
+    mount: Mount = _selected["mount"]
+    return mount
+
+
+def _check_mount(mount: Sequence[float] | None) -> Mount:
+    values = selected_mount() if mount is None else tuple(float(v) for v in mount)
+    if len(values) != 6 or not np.isfinite(values).all():
+        raise RobotModelError(f"camera mount: expected 6 finite values x y z roll pitch yaw, "
+                              f"got {mount!r}")
+    return values
 
 
 def _check_model(model: str | None) -> str:
-    model = _selected[0] if model is None else model
+    model = selected_model() if model is None else model
     if model not in MODELS:
         raise RobotModelError(f"unknown robot model {model!r} (known: {', '.join(MODELS)})")
     return model
@@ -132,20 +163,33 @@ def _fmt(values: tuple[float, ...]) -> str:
     return " ".join(f"{v:.12g}" for v in values)
 
 
-def urdf_path(model: str | None = None) -> Path:
-    """The arm's URDF with absolute mesh paths and the camera frames, cached on disk."""
-    return _urdf_path(_check_model(model))
+def urdf_path(model: str | None = None, camera_mount: Sequence[float] | None = None) -> Path:
+    """The arm's URDF with absolute mesh paths and the camera frames (at `camera_mount`,
+    default the selected one), cached on disk."""
+    return _urdf_path(_check_model(model), _check_mount(camera_mount))
 
 
 @functools.cache
-def _urdf_path(model: str) -> Path:
+def _urdf_path(model: str, mount: Mount) -> Path:
     root = _source_root(model)
     for name, parent, xyz, rpy in _CAMERA_FRAMES:
+        xyz_text, rpy_text = _fmt(xyz), _fmt(rpy)
+        if parent == HAND_FRAME and mount != DEFAULT_CAMERA_MOUNT:
+            # the screw frame placed so that the colour optical frame lands on the mount;
+            # full precision, as a calibrated mount is meant to the micrometre
+            T = hand_screw(mount)
+            with warnings.catch_warnings():
+                # the screw frame's pitch is near -pi/2: scipy warns that roll and yaw
+                # are not unique there; the angles it gives still make the matrix exactly
+                warnings.simplefilter("ignore", UserWarning)
+                angles = Rotation.from_matrix(T[:3, :3]).as_euler("xyz")
+            xyz_text = " ".join(repr(float(v)) for v in T[:3, 3])
+            rpy_text = " ".join(repr(float(v)) for v in angles)
         ET.SubElement(root, "link", name=name)
         joint = ET.SubElement(root, "joint", name=f"{name}_joint", type="fixed")
         ET.SubElement(joint, "parent", link=parent)
         ET.SubElement(joint, "child", link=name)
-        ET.SubElement(joint, "origin", xyz=_fmt(xyz), rpy=_fmt(rpy))
+        ET.SubElement(joint, "origin", xyz=xyz_text, rpy=rpy_text)
     out_text = ET.tostring(root, encoding="unicode")
     digest = hashlib.sha1(out_text.encode()).hexdigest()[:12]
     out = Path(tempfile.gettempdir()) / f"surfpath-{model}-{digest}.urdf"
@@ -165,12 +209,48 @@ def _chain(names: list[str]) -> np.ndarray:
     return T
 
 
-# The mount as constants, so geometry code needs no robot model.
-T_HAND_CAMERA = _chain(["camera_bottom_screw_frame", "camera_link", "camera_color_frame",
-                        CAMERA_FRAME])
-T_HAND_DEPTH = _chain(["camera_bottom_screw_frame", "camera_link", DEPTH_FRAME])
+# The original's mount, so geometry code needs no robot model.
+_T_HAND_SCREW = _chain(["camera_bottom_screw_frame"])
+_T_HAND_CAMERA = _chain(["camera_bottom_screw_frame", "camera_link", "camera_color_frame",
+                         CAMERA_FRAME])
+_T_SCREW_CAMERA = np.linalg.inv(_T_HAND_SCREW) @ _T_HAND_CAMERA
 T_HAND_TCP = transform(t=[0.0, 0.0, 0.1034])
-T_TCP_CAMERA = np.linalg.inv(T_HAND_TCP) @ T_HAND_CAMERA
+
+
+def mount_matrix(mount: Sequence[float]) -> np.ndarray:
+    """T_hand_camera of a mount [x, y, z, roll, pitch, yaw] (the original's chain at the
+    default)."""
+    mount = _check_mount(mount)
+    if mount == DEFAULT_CAMERA_MOUNT:
+        return _T_HAND_CAMERA.copy()
+    return transform(rpy_matrix(*mount[3:]), mount[:3])
+
+
+def matrix_mount(T_hand_camera: np.ndarray) -> Mount:
+    """The mount [x, y, z, roll, pitch, yaw] of a T_hand_camera."""
+    rpy = Rotation.from_matrix(np.asarray(T_hand_camera)[:3, :3]).as_euler("xyz")
+    return _check_mount([*np.asarray(T_hand_camera)[:3, 3], *rpy])
+
+
+def hand_camera(mount: Sequence[float] | None = None) -> np.ndarray:
+    """T_hand_camera: the colour optical frame in the hand frame (default: selected mount)."""
+    return mount_matrix(_check_mount(mount))
+
+
+def tcp_camera(mount: Sequence[float] | None = None) -> np.ndarray:
+    """T_tcp_camera: the colour optical frame in the TCP frame."""
+    out: np.ndarray = np.linalg.inv(T_HAND_TCP) @ hand_camera(mount)
+    return out
+
+
+def hand_screw(mount: Sequence[float] | None = None) -> np.ndarray:
+    """T_hand_screw: the camera body's bottom screw frame, rigid with the colour optical
+    frame (the collision box is placed in it)."""
+    mount = _check_mount(mount)
+    if mount == DEFAULT_CAMERA_MOUNT:
+        return _T_HAND_SCREW.copy()
+    out: np.ndarray = mount_matrix(mount) @ np.linalg.inv(_T_SCREW_CAMERA)
+    return out
 
 
 @dataclass(frozen=True)
@@ -233,12 +313,15 @@ class PandaModel:
     """placo's model of the arm (the Panda or the FR3, default the selected one) with the
     camera frames; forward kinematics on it."""
 
-    def __init__(self, model: str | None = None) -> None:
+    def __init__(self, model: str | None = None,
+                 camera_mount: Sequence[float] | None = None) -> None:
         import placo  # heavy import, only where a model is built
 
         self.placo = placo
         self.name = _check_model(model)
-        self.robot = placo.RobotWrapper(str(urdf_path(self.name)), placo.Flags.ignore_collisions)
+        self.camera_mount = _check_mount(camera_mount)
+        self.robot = placo.RobotWrapper(str(urdf_path(self.name, self.camera_mount)),
+                                        placo.Flags.ignore_collisions)
         self.limits = joint_limits(self.name)
         for name in ("panda_finger_joint1", "panda_finger_joint2"):
             self.robot.set_joint(name, 0.04)

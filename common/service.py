@@ -52,7 +52,8 @@ def service_main(name: str, factory: ServiceFactory, argv: list[str] | None = No
         args = parser.parse_args(argv)
         log = setup_logging(name)
         config = config_from_args(args)
-        select_model(config.robot.model)  # one arm per process: camera, motion, viewer
+        # one arm and camera mount per process: camera, motion, viewer
+        select_model(config.robot.model, config.robot.camera_mount)
         stop = stop_on_signals(log)
         try:
             bus = Bus(config, name)

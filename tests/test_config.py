@@ -68,6 +68,10 @@ def _write(tmp_path: Path, text: str) -> Path:
     ("[camera.noise]\nstrobe_duty = 1.5\n", "camera.noise.strobe_duty"),
     ("[session]\nstart_pose = 'upside_down'\n", "session.start_pose"),
     ("[start_poses.mine]\npose = [0, 0, 0]\njoints = [0, 0, 0, 0, 0, 0, 0]\n", "start_poses.mine"),
+    ("[robot]\ncamera_mount = [0.05, 0, 0]\n", "robot.camera_mount"),
+    ("[robot]\ncamera_mount = [0.05, 0, 0, 0, 0, 'pi']\n", "robot.camera_mount[5]"),
+    ("[robot]\ncamera_mount = 0.05\n", "robot.camera_mount"),
+    ("[robot]\ncamera_mount = [5.0, 0, 0, 0, 0, 0]\n", "robot.camera_mount"),
 ])
 def test_bad_values_name_the_key(tmp_path: Path, text: str, key: str):
     with pytest.raises(ConfigError) as info:

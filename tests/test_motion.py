@@ -13,7 +13,7 @@ import pytest
 from common import messages as m
 from common.config import load_config
 from common.geometry import matrix_to_pose7, pose7_to_matrix
-from common.robot import T_TCP_CAMERA
+from common.robot import tcp_camera
 from services.motion.cli import ik_main
 from services.motion.executor import SimulatedArm
 from services.motion.fixtures import wave_sheet_path
@@ -49,7 +49,7 @@ def motion_config(port: int, *extra: str):
 
 def make_targets(poses: np.ndarray) -> m.InspectionTargets:
     T_cam = pose7_to_matrix(poses)
-    tcp = matrix_to_pose7(T_cam @ np.linalg.inv(T_TCP_CAMERA))
+    tcp = matrix_to_pose7(T_cam @ np.linalg.inv(tcp_camera()))
     n = len(poses)
     return m.InspectionTargets(request_id=uuid.uuid4().hex, camera_poses=poses, tcp_poses=tcp,
                                surface_points=poses[:, :3] - 0.25 * T_cam[:, :3, 2],

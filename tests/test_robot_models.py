@@ -85,3 +85,29 @@ def test_an_unknown_model_or_a_franky_arm_without_an_address_fails_at_start_up()
         load_config(overrides=["motion.backend=franky"], env={})
     assert load_config(overrides=["motion.backend=franky", "motion.robot_ip=127.0.0.1"],
                        env={}).motion.backend == "franky"
+
+
+def test_the_camera_mount_is_the_config_s_and_moves_the_camera_rigidly() -> None:
+    from common.robot import DEFAULT_CAMERA_MOUNT, hand_camera, hand_screw, mount_matrix
+    from common.robot import _T_HAND_CAMERA as CHAIN
+
+    # The config's default is the original's chain: the same matrix, bit for bit.
+    assert tuple(CONFIG.robot.camera_mount) == DEFAULT_CAMERA_MOUNT
+    assert np.array_equal(mount_matrix(CONFIG.robot.camera_mount), CHAIN)
+    assert urdf_path(camera_mount=DEFAULT_CAMERA_MOUNT) == urdf_path()
+    # Another mount: the colour optical frame lands on it in the hand, the screw frame
+    # (the collision box) goes along, and the selection reaches the functions' defaults.
+    mount = (0.06, -0.03, -0.03, 0.01, -0.02, 1.6)
+    model = PandaModel(camera_mount=mount)
+    T_hand = (np.linalg.inv(model.fk(DOWN_MED, "panda_hand")) @ model.T_world(CAMERA_FRAME))
+    np.testing.assert_allclose(T_hand, mount_matrix(mount), atol=1e-9)
+    np.testing.assert_allclose(np.linalg.inv(hand_screw(mount)) @ mount_matrix(mount),
+                               np.linalg.inv(hand_screw()) @ hand_camera(), atol=1e-12)
+    select_model("panda", mount)
+    try:
+        np.testing.assert_allclose(PandaModel().fk(DOWN_MED), model.fk(DOWN_MED), atol=1e-12)
+        assert np.array_equal(hand_camera(), mount_matrix(mount))
+    finally:
+        select_model("panda")
+    with pytest.raises(RobotModelError, match="camera mount"):
+        select_model("panda", (0.0, 0.0, 0.0))

@@ -16,7 +16,7 @@ import numpy as np
 
 from common.config import CameraConfig
 from common.messages import CameraInfo, RgbdFrame
-from common.robot import CAMERA_FRAME, T_HAND_CAMERA, PandaModel
+from common.robot import CAMERA_FRAME, PandaModel, hand_camera
 
 FRAME_TIMEOUT_MS = 5000
 
@@ -108,7 +108,7 @@ class RealSenseCamera:
         return CameraInfo(camera_id=c.camera_id, model=self.model_name, width=self.width,
                           height=self.height, K=self.K, depth_scale=float(self.depth_scale),
                           fps=c.fps, depth_min_m=c.depth_min_m, depth_max_m=c.depth_max_m,
-                          T_hand_camera=T_HAND_CAMERA)
+                          T_hand_camera=hand_camera())
 
     def render(self, q: np.ndarray, seq: int = 0, stamp: float | None = None) -> RgbdFrame:
         try:

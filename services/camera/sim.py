@@ -22,7 +22,7 @@ from common.camera import intrinsics
 from common.config import CameraConfig, ConfigError, NoiseConfig, build, to_dict
 from common.geometry import camera_rays, rotate
 from common.messages import CameraInfo, RgbdFrame
-from common.robot import CAMERA_FRAME, T_HAND_CAMERA, PandaModel, collision_meshes
+from common.robot import CAMERA_FRAME, PandaModel, collision_meshes, hand_camera, selected_mount
 from common.scene import Scene
 from services.camera.noise import NoiseModel, NoiseReport
 
@@ -74,9 +74,13 @@ class SimulatedCamera:
     model_name = "Intel RealSense D435 (simulated)"
 
     def __init__(self, scene: Scene, camera: CameraConfig, occlude_robot: bool = True,
-                 nthreads: int = 1, adaptive: bool = True):
+                 nthreads: int = 1, adaptive: bool = True,
+                 camera_mount: tuple[float, ...] | None = None):
         self.scene = scene
         self.camera = camera
+        # the mount the frames are rendered from (default: the selected one); another
+        # mount simulates a camera whose true mount differs from the configured one
+        self.camera_mount = selected_mount() if camera_mount is None else tuple(camera_mount)
         self.K, self.width, self.height = intrinsics(camera)
         self.nthreads = nthreads
         self.occlude_robot = occlude_robot
@@ -130,7 +134,7 @@ class SimulatedCamera:
     # ----------------------------------------------------------------------------------
     def _load_robot(self) -> None:
         rigid: list[o3d.geometry.TriangleMesh] = []
-        T_camera_hand = np.linalg.inv(T_HAND_CAMERA)
+        T_camera_hand = np.linalg.inv(hand_camera(self.camera_mount))
         # link7 in the hand frame: the flange offset and the hand's -45 deg about z
         model = self.panda()
         model.set_q(np.zeros(7))
@@ -162,7 +166,7 @@ class SimulatedCamera:
 
     def panda(self) -> PandaModel:
         if self._model is None:
-            self._model = PandaModel()
+            self._model = PandaModel(camera_mount=self.camera_mount)
         return self._model
 
     def info(self) -> CameraInfo:
@@ -170,7 +174,7 @@ class SimulatedCamera:
         return CameraInfo(camera_id=c.camera_id, model=self.model_name, width=self.width,
                           height=self.height, K=self.K, depth_scale=DEPTH_SCALE, fps=c.fps,
                           depth_min_m=c.depth_min_m, depth_max_m=c.depth_max_m,
-                          T_hand_camera=T_HAND_CAMERA)
+                          T_hand_camera=hand_camera(self.camera_mount))
 
     def camera_pose(self, q: np.ndarray) -> np.ndarray:
         return self.panda().fk(np.asarray(q, dtype=float), CAMERA_FRAME)

@@ -71,7 +71,7 @@ def ik_main(argv: list[str]) -> int:
     args = parser.parse_args(argv)
     log = setup_logging("ik")
     config = config_from_args(args)
-    select_model(config.robot.model)
+    select_model(config.robot.model, config.robot.camera_mount)
     poses = load_poses(args.poses)
     seed_name = known_start_pose(config.start_poses, args.seed or config.session.start_pose)
     checker = None

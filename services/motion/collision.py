@@ -24,8 +24,8 @@ from typing import Any
 
 import numpy as np
 
-from common.geometry import rpy_matrix, transform
-from common.robot import ARM_JOINTS, HAND_FRAME, srdf_path, urdf_path
+from common.geometry import transform
+from common.robot import ARM_JOINTS, HAND_FRAME, hand_screw, srdf_path, urdf_path
 
 log = logging.getLogger(__name__)
 
@@ -36,7 +36,6 @@ CAMERA_BODY = "camera_d435"
 # 25 mm the original's left_extended_low start pose would touch link 5.
 _CAMERA_SIZE = (0.020, 0.090, 0.025)
 _CAMERA_CENTRE = (-0.006, 0.0, 0.0125)
-_T_HAND_SCREW = transform(rpy_matrix(np.pi, -np.pi / 2, 0.0), (0.045, 0.0, -0.035))
 # Links the camera is mounted on or right beside: contact with them is the mount itself.
 _CAMERA_MOUNT_LINKS = ("panda_hand", "panda_link7", "panda_leftfinger", "panda_rightfinger",
                        "panda_link6")
@@ -184,7 +183,7 @@ class CollisionChecker:
         pin = self._pin
         hand = self.model.getFrameId(HAND_FRAME)
         frame = self.model.frames[hand]
-        T_hand_box = _T_HAND_SCREW @ transform(t=_CAMERA_CENTRE)
+        T_hand_box = hand_screw() @ transform(t=_CAMERA_CENTRE)
         placement = frame.placement * pin.SE3(T_hand_box[:3, :3], T_hand_box[:3, 3])
         obj = pin.GeometryObject(CAMERA_BODY, frame.parentJoint, hand, placement,
                                  coal.Box(*_CAMERA_SIZE))

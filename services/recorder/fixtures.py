@@ -17,7 +17,7 @@ from common.camera import intrinsics
 from common.config import CameraConfig
 from common.geometry import matrix_to_pose7, pose7_to_matrix
 from common.keys import Keys
-from common.robot import ARM_JOINTS, T_HAND_CAMERA, T_TCP_CAMERA
+from common.robot import ARM_JOINTS, hand_camera, tcp_camera
 from services.session.coverage import find_gaps
 from services.session.shots import make_shot
 
@@ -87,7 +87,7 @@ def session_messages(keys: Keys, request_id: str = "req-1", session_id: str = "s
     out.append((keys.camera_info("d435"), m.CameraInfo(
         camera_id="d435", stamp=tick(), model="D435", width=64, height=48,
         K=camera_K(64, 48), depth_scale=0.001, fps=30.0, depth_min_m=0.2, depth_max_m=1.0,
-        T_hand_camera=T_HAND_CAMERA)))
+        T_hand_camera=hand_camera())))
     out.append((keys.session_command, m.SessionCommand(
         request_id=session_id, command="inspect", args={"samples": 1, "mode": "centre-x"})))
     out.append((keys.session_status, m.SessionStatus(
@@ -132,7 +132,7 @@ def session_messages(keys: Keys, request_id: str = "req-1", session_id: str = "s
     cam_pos = prof_pts + STANDOFF_M * prof_nrm
     quat = _quat_from_z(-prof_nrm)
     camera_poses = np.hstack([cam_pos, quat])
-    tcp = np.array([matrix_to_pose7(pose7_to_matrix(p) @ np.linalg.inv(T_TCP_CAMERA))
+    tcp = np.array([matrix_to_pose7(pose7_to_matrix(p) @ np.linalg.inv(tcp_camera()))
                     for p in camera_poses])
     n = len(camera_poses)
     out.append((keys.targets, m.InspectionTargets(

@@ -22,12 +22,10 @@ import numpy as np
 
 from common.config import PipelineConfig
 from common.geometry import matrix_to_pose7, pose7_to_matrix
-from common.robot import T_TCP_CAMERA
+from common.robot import tcp_camera
 from services.targets import filters, ordering
 
 log = logging.getLogger(__name__)
-
-T_CAMERA_TCP = np.linalg.inv(T_TCP_CAMERA)
 
 # Camera looking straight down with its image x axis along world -y: the camera of the
 # original's down-looking start poses (TCP x along world x, TCP z down).
@@ -174,12 +172,15 @@ def camera_transforms(points: np.ndarray, normals: np.ndarray, z_offset: float,
 
 
 def tcp_from_camera(T_world_camera: np.ndarray) -> np.ndarray:
-    """T_world_tcp = T_world_camera @ inv(T_TCP_CAMERA), for (..., 4, 4)."""
-    return T_world_camera @ T_CAMERA_TCP
+    """T_world_tcp = T_world_camera @ inv(T_tcp_camera) (the selected mount), for
+    (..., 4, 4)."""
+    out: np.ndarray = T_world_camera @ np.linalg.inv(tcp_camera())
+    return out
 
 
 def camera_from_tcp(T_world_tcp: np.ndarray) -> np.ndarray:
-    return T_world_tcp @ T_TCP_CAMERA
+    out: np.ndarray = T_world_tcp @ tcp_camera()
+    return out
 
 
 def plan_targets(points: np.ndarray, normals: np.ndarray, profile_ids: np.ndarray,

@@ -202,7 +202,7 @@ def view_main(argv: list[str] | None = None) -> int:
     setup_logging("view")
     RecordingReader(existing_file(args.file))  # an MCAP file, before a viewer opens
     config = config_from_args(args)
-    select_model(config.robot.model)
+    select_model(config.robot.model, config.robot.camera_mount)
     keys = Keys(config.bus.prefix)
     stop = stop_on_signals(log) if args.serve else None  # before the server is up
     rec, scene, server = _setup(args, keys)
