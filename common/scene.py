@@ -16,6 +16,11 @@ A scene is a YAML file (poses in the robot base frame, metres and degrees):
     mode: multi-x                       # optional: the profile mode that suits the object
     noise: {strobe: true}               # optional overrides of camera.noise
 
+A `charuco` primitive is a calibration board (`common.charuco`): a plane facing +z of
+its pose, centred, textured with the printed board (`squares: [columns, rows]`,
+`square_m`, `marker_m`, `dictionary`, a white `margin_m` around it), which the
+simulated camera renders as a print.
+
 `role: object` marks what is inspected (`Scene.object_mesh()` is the truth paths are
 scored against); `distractor` is seen but not inspected; `ground` is support (the floor,
 a stand). A bare name (no suffix, no folder) is a shipped scene,
@@ -36,7 +41,8 @@ import open3d as o3d
 import yaml
 
 from common import primitives
-from common.geometry import pose_list_to_matrix
+from common.charuco import BoardError, BoardSpec, board_texture
+from common.geometry import pose_list_to_matrix, rpy_matrix, transform
 
 SCENES_DIR = Path(__file__).resolve().parents[1] / "services" / "camera" / "scenes"
 ROLES = ("object", "distractor", "ground")
@@ -52,12 +58,33 @@ class SceneError(ValueError):
 
 
 @dataclass
+class Texture:
+    """A printed image on a planar object: grey levels (0..1) over the texture frame's
+    x (image columns) and y (rows), z into the print, origin at the image's corner."""
+
+    image: np.ndarray  # (rows, columns) float32
+    texel_m: float
+    T_world_texture: np.ndarray
+    board: BoardSpec | None = None  # the ChArUco board printed on it
+    T_texture_board: np.ndarray = field(default_factory=lambda: np.eye(4))
+
+    @property
+    def T_world_board(self) -> np.ndarray:
+        out: np.ndarray = self.T_world_texture @ self.T_texture_board
+        return out
+
+
+@dataclass
 class SceneObject:
     name: str
     role: str
     mesh: o3d.geometry.TriangleMesh  # in the robot base (world) frame
     spec: dict[str, Any]
     color: tuple[float, float, float] = (0.75, 0.75, 0.72)
+    texture: Texture | None = None
+
+    def boards(self) -> list[Texture]:
+        return [self.texture] if self.texture is not None and self.texture.board else []
 
 
 @dataclass
@@ -79,6 +106,10 @@ class Scene:
 
     def all_meshes(self) -> list[o3d.geometry.TriangleMesh]:
         return self.meshes()
+
+    def boards(self) -> list[Texture]:
+        """The calibration boards in the scene (textures with a ChArUco board)."""
+        return [board for o in self.objects for board in o.boards()]
 
     @property
     def name(self) -> str:
@@ -165,6 +196,7 @@ class _Spec:
     def __init__(self, index: int, spec: dict[str, Any], name: str):
         self.index, self.spec, self.name = index, spec, name
         self.used = set(_COMMON_KEYS)
+        self.texture: Texture | None = None  # in the object's frame, set by its builder
 
     def error(self, field_name: str, reason: str) -> SceneError:
         return SceneError(f"object {self.index} ({self.name!r}) field {field_name!r}: {reason}")
@@ -247,10 +279,15 @@ def _build_object(index: int, spec: Any, base: Path) -> SceneObject:
                                        f"(known: {', '.join(sorted(PRIMITIVES))})")
         mesh = builder(s)
     s.check_unused()
-    mesh.transform(pose_list_to_matrix(pose))
+    T_world_object = pose_list_to_matrix(pose)
+    mesh.transform(T_world_object)
     mesh.compute_triangle_normals()
     mesh.compute_vertex_normals()
-    return SceneObject(name=name, role=role, mesh=mesh, spec=dict(spec), color=color)
+    texture = s.texture
+    if texture is not None:
+        texture.T_world_texture = T_world_object @ texture.T_world_texture
+    return SceneObject(name=name, role=role, mesh=mesh, spec=dict(spec), color=color,
+                       texture=texture)
 
 
 def _load_mesh_file(s: _Spec, base: Path) -> o3d.geometry.TriangleMesh:
@@ -333,6 +370,33 @@ def _bench(s: _Spec) -> o3d.geometry.TriangleMesh:
     return primitives.bench(length, depth, height, seat, leg)
 
 
+def _charuco(s: _Spec) -> o3d.geometry.TriangleMesh:
+    s.used.add("squares")
+    squares = s.spec.get("squares", [7, 5])
+    if (not isinstance(squares, list) or len(squares) != 2
+            or not all(isinstance(v, int) and not isinstance(v, bool) for v in squares)):
+        raise s.error("squares", f"expected [columns, rows] integers, got {squares!r}")
+    square_m = s.number("square_m", 0.03, hi=1.0)
+    board = BoardSpec((squares[0], squares[1]), square_m, s.number("marker_m", 0.022),
+                      s.text("dictionary", "5X5_100"))
+    margin_m = s.number("margin_m", square_m / 2, positive=False, lo=0.0, hi=1.0)
+    texel_m = square_m / s.integer("texels_per_square", 60, 8, 1000)
+    margin_m = round(margin_m / texel_m) * texel_m  # whole texels, as the image has
+    # sigma about half a pixel's footprint at 0.4 m (the D435's 615 px focal length)
+    blur_m = s.number("blur_m", 0.0003, positive=False, lo=0.0, hi=0.01)
+    try:
+        image = board_texture(board, texel_m, margin_m, blur_m)
+    except BoardError as exc:
+        raise s.error(exc.field, str(exc)) from None
+    width, height = image.shape[1] * texel_m, image.shape[0] * texel_m
+    # the texture frame (x along the columns, y down the rows, z into the print) in the
+    # object's frame, whose +z is the printed side's normal
+    s.texture = Texture(image, texel_m, transform(rpy_matrix(np.pi, 0.0, 0.0),
+                                                  (-width / 2, height / 2, 0.0)),
+                        board, transform(t=(margin_m, margin_m, 0.0)))
+    return primitives.plane(width, height)
+
+
 PRIMITIVES: dict[str, Callable[[_Spec], o3d.geometry.TriangleMesh]] = {
     "box": _box,
     "cylinder": _cylinder,
@@ -343,6 +407,7 @@ PRIMITIVES: dict[str, Callable[[_Spec], o3d.geometry.TriangleMesh]] = {
     "aerofoil": _aerofoil,
     "suction_roll": _suction_roll,
     "bench": _bench,
+    "charuco": _charuco,
 }
 
 

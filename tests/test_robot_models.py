@@ -88,8 +88,8 @@ def test_an_unknown_model_or_a_franky_arm_without_an_address_fails_at_start_up()
 
 
 def test_the_camera_mount_is_the_config_s_and_moves_the_camera_rigidly() -> None:
-    from common.robot import DEFAULT_CAMERA_MOUNT, hand_camera, hand_screw, mount_matrix
     from common.robot import _T_HAND_CAMERA as CHAIN
+    from common.robot import DEFAULT_CAMERA_MOUNT, hand_camera, hand_screw, mount_matrix
 
     # The config's default is the original's chain: the same matrix, bit for bit.
     assert tuple(CONFIG.robot.camera_mount) == DEFAULT_CAMERA_MOUNT

@@ -142,3 +142,16 @@ def test_car_is_in_view_from_its_start_pose():
     assert on_car.mean() > 0.25, on_car.mean()  # 38 % of the returns at 69.4 deg HFOV
     centre = (v == frame.height // 2) & (u == frame.width // 2)
     assert on_car[centre].all()  # the view is centred on it (cluster_centered picks it)
+
+
+def test_the_calibration_scene_holds_a_charuco_board_on_its_table():
+    scene = load_scene("calibration")
+    (board,) = scene.boards()
+    assert board.board is not None and board.board.squares == (7, 5)
+    # printed side up, 0.1 mm above the table top, the texture a white-margined print
+    assert board.T_world_board[2, 2] == pytest.approx(-1.0)
+    assert board.T_world_board[2, 3] == pytest.approx(0.1001)
+    assert board.image.min() < 0.05 and board.image[0, 0] == pytest.approx(1.0)
+    bad = {"objects": [{"primitive": "charuco", "dictionary": "9X9_1"}]}
+    with pytest.raises(SceneError, match="object 0 .*'dictionary'.*9X9_1"):
+        parse_scene(bad, Path("x.yaml"))

@@ -23,7 +23,7 @@ from common.config import CameraConfig, ConfigError, NoiseConfig, build, to_dict
 from common.geometry import camera_rays, rotate
 from common.messages import CameraInfo, RgbdFrame
 from common.robot import CAMERA_FRAME, PandaModel, collision_meshes, hand_camera, selected_mount
-from common.scene import Scene
+from common.scene import Scene, Texture
 from services.camera.noise import NoiseModel, NoiseReport
 
 DEPTH_SCALE = 0.001  # metres per depth unit: uint16 millimetres
@@ -103,9 +103,12 @@ class SimulatedCamera:
                                                                           self._gw - 1)
         self._raycast = o3d.t.geometry.RaycastingScene()
         colors = []
+        self._textures: list[tuple[int, Texture]] = []  # (geometry id, texture)
         for obj in scene.objects:
-            self._raycast.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(obj.mesh))
+            gid = self._raycast.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(obj.mesh))
             colors.append(obj.color)
+            if obj.texture is not None:
+                self._textures.append((gid, obj.texture))
         # colour lookup [geometry row, light level] -> rgb; rows: scene objects, no
         # return, robot
         self._background_id = len(colors)
@@ -216,6 +219,7 @@ class SimulatedCamera:
         hit = np.isfinite(t) & (t >= c.depth_min_m) & (t <= c.depth_max_m)
         depth_m = np.where(hit, t, 0.0).astype(np.float32).reshape(self.height, self.width)
         color = self._shade(albedo_idx, cos, stamp)
+        self._print_textures(color, albedo_idx, t, cos, T)
         t3 = time.perf_counter()
         noisy, report = self.noise.apply(depth_m, cos.reshape(self.height, self.width), stamp)
         depth = np.round(noisy * (1.0 / DEPTH_SCALE)).astype(np.uint16)
@@ -370,6 +374,24 @@ class SimulatedCamera:
         v, u = np.mgrid[v0:v1, u0:u1]
         return (v * self.width + u).ravel()
 
+    def _print_textures(self, rgb: np.ndarray, albedo_idx: np.ndarray, t: np.ndarray,
+                        cos: np.ndarray, T_world_camera: np.ndarray) -> None:
+        """Colour the pixels that see a textured object from its image at the hit point
+        (bilinear), under the same headlight as `_shade`; in place."""
+        flat = rgb.reshape(-1, 3)
+        for gid, texture in self._textures:
+            pixels = np.flatnonzero(albedo_idx == gid)
+            if pixels.size == 0:
+                continue
+            # unit-z rays: the hit distance is the depth, so the point is ray * depth
+            points = self._dirs[pixels].astype(float) * t[pixels, None]
+            T = np.linalg.inv(texture.T_world_texture) @ T_world_camera
+            uv = (points @ T[:2, :3].T + T[:2, 3]) / texture.texel_m - 0.5  # texel centres
+            grey = _bilinear(texture.image, uv)
+            light = AMBIENT + (1.0 - AMBIENT) * np.clip(cos[pixels], 0.0, 1.0)
+            flat[pixels] = (np.clip(grey * light, 0.0, 1.0) * 255.0 + 0.5).astype(
+                np.uint8)[:, None]
+
     def _shade(self, albedo_idx: np.ndarray, cos: np.ndarray, stamp: float) -> np.ndarray:
         """Lambertian shading under a headlight: edges and slopes show as brightness steps;
         a lit strobe brightens the region it lights."""
@@ -379,3 +401,18 @@ class SimulatedCamera:
             lit = self.noise.lit_flat
             rgb.reshape(-1, 3)[lit] = self._lut_lit[albedo_idx[lit], level[lit]]
         return rgb
+
+
+def _bilinear(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """`image` sampled at (N, 2) column, row coordinates (texel centres at integers),
+    clamped at the border."""
+    h, w = image.shape
+    u = np.clip(uv[:, 0], 0.0, w - 1.0)
+    v = np.clip(uv[:, 1], 0.0, h - 1.0)
+    u0 = np.minimum(u.astype(np.int64), w - 2)
+    v0 = np.minimum(v.astype(np.int64), h - 2)
+    fu, fv = u - u0, v - v0
+    top = image[v0, u0] * (1 - fu) + image[v0, u0 + 1] * fu
+    bottom = image[v0 + 1, u0] * (1 - fu) + image[v0 + 1, u0 + 1] * fu
+    out: np.ndarray = top * (1 - fv) + bottom * fv
+    return out

@@ -135,15 +135,17 @@ def all_main(argv: list[str]) -> int:
         description="score every shipped scene (each in its own profile mode) in one run; "
                     "writes OUT.json and, beside it, OUT-<scene>.png per scene")
     parser.add_argument("--scenes", nargs="+", metavar="SCENE",
-                        help="scene names or files (default: every shipped scene)")
+                        help="scene names or files (default: every shipped scene but "
+                             "the calibration boards)")
     args, config = _parse(parser, argv, "runs per scene", "write the figures as JSON, plots beside")
     t0 = time.perf_counter()
-    names = args.scenes or scene_names()
+    scenes = [load_scene(name) for name in args.scenes or scene_names()]
+    if not args.scenes:  # a calibration board is no inspection task
+        scenes = [scene for scene in scenes if not scene.boards()]
     results: dict[str, Any] = {}
     rows = []
-    for k, name in enumerate(names, 1):
-        scene = load_scene(name)
-        print(f"[eval all] scene {k}/{len(names)}: {scene.name} ({scene.mode or 'default mode'})",
+    for k, scene in enumerate(scenes, 1):
+        print(f"[eval all] scene {k}/{len(scenes)}: {scene.name} ({scene.mode or 'default mode'})",
               flush=True)
         summary, runs = evaluate(scene, config, scene.mode, None, args.runs, args.seed,
                                  progress=lambda line: print(line, flush=True))
@@ -158,7 +160,7 @@ def all_main(argv: list[str]) -> int:
             summary["plot"] = png.name
     print(TABLE_HEAD)
     print("\n".join(rows))
-    print(f"evaluated {len(names)} scene(s) in {time.perf_counter() - t0:.1f} s")
+    print(f"evaluated {len(scenes)} scene(s) in {time.perf_counter() - t0:.1f} s")
     _write_json(args.json, {"scenes": results, "runs": args.runs, "seed": args.seed})
     return 0
 
