@@ -58,6 +58,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "inspect": ("services.session.client:main", "run an inspection session on running services"),
     "run": ("common.cli:run_service", "run one service in the foreground: surfpath run NAME"),
     "camera": ("services.camera.cli:main", "camera tools: render, list"),
+    "calibrate": ("services.calibration.cli:main",
+                  "hand-eye: measure the camera mount from views of a board"),
     "ik": ("services.motion.cli:ik_main", "check poses with inverse kinematics"),
     "path": ("services.targets.cli:main", "saved paths: show, import, export, offset"),
     "replay": ("services.recorder.replay:main", "republish an MCAP recording onto the bus"),

@@ -1,0 +1,81 @@
+"""Hand-eye calibration in simulation: the rendered board, AX = XB, and the command.
+
+Real IK, real rendering, real OpenCV detection: the simulated camera sits at a mount 5 mm
+and 1 deg off the configured default, and `surfpath calibrate hand-eye` must find it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from common.config import load_config
+from common.geometry import transform
+from common.robot import DEFAULT_CAMERA_MOUNT, matrix_mount, mount_matrix
+from common.scene import load_scene
+from services.calibration.cli import board_centre, hand_eye_main
+from services.calibration.handeye import (
+    detect_board,
+    mount_error,
+    residuals,
+    solve_hand_eye,
+    view_poses,
+)
+from services.camera.sim import SimulatedCamera
+
+CONFIG = load_config(env={})
+# the default mount moved by (3, 4, 0) mm and turned 1 deg about a tilted axis
+_R_OFF = Rotation.from_rotvec(np.radians(1.0) * np.array([0.6, -0.48, 0.64]))
+TRUE_T = mount_matrix(DEFAULT_CAMERA_MOUNT) @ transform(_R_OFF.as_matrix())
+TRUE_T[:3, 3] += [0.003, 0.004, 0.0]
+TRUE_MOUNT = list(matrix_mount(TRUE_T))
+
+
+def test_the_simulated_camera_prints_the_board_where_it_lies():
+    scene = load_scene("calibration")
+    (board,) = scene.boards()
+    camera = SimulatedCamera(scene, CONFIG.camera)
+    T_world_camera = view_poses(board_centre(board), 1, 0.4)[0]
+    frame = camera.render_at(T_world_camera)
+    view = detect_board(frame.color, board.board, frame.K)
+    assert view is not None and len(view.corner_ids) == 24  # every inner corner of 7 x 5
+    assert view.reprojection_px < 0.2
+    truth = np.linalg.inv(T_world_camera) @ board.T_world_board
+    position_mm, rotation_deg = mount_error(truth, view.T_camera_board)
+    assert position_mm < 1.0 and rotation_deg < 0.3, (position_mm, rotation_deg)
+
+
+def test_ax_xb_recovers_a_known_mount_from_exact_poses():
+    rng = np.random.default_rng(1)
+    hands = np.tile(np.eye(4), (8, 1, 1))
+    hands[:, :3, :3] = Rotation.from_rotvec(rng.normal(0, 0.5, (8, 3))).as_matrix()
+    hands[:, :3, 3] = rng.normal([0.4, 0, 0.4], 0.1, (8, 3))
+    T_base_board = transform(Rotation.from_rotvec([0.1, 3.0, 0.2]).as_matrix(), [0.5, 0, 0.1])
+    boards = np.linalg.inv(hands @ TRUE_T) @ T_base_board
+    for method in ("TSAI", "PARK"):
+        X = solve_hand_eye(hands, boards, method)
+        position_mm, rotation_deg = mount_error(X, TRUE_T)
+        assert position_mm < 1e-6 and rotation_deg < 1e-6, method
+        assert residuals(hands, boards, X).summary()["position_max_mm"] < 1e-6
+
+
+def test_the_command_recovers_the_true_mount_and_writes_a_loadable_config(tmp_path, capsys):
+    out = tmp_path / "mount.toml"
+    assert mount_error(mount_matrix(CONFIG.robot.camera_mount), TRUE_T)[0] == pytest.approx(
+        5.0, abs=1e-9)
+    code = hand_eye_main(["--true-mount", ",".join(repr(v) for v in TRUE_MOUNT),
+                          "--views", "12", "--out", str(out)])
+    printed = capsys.readouterr().out
+    assert code == 0, printed
+    assert "<- kept" in printed and "from the true mount" in printed
+    measured = load_config(out, env={}).robot.camera_mount
+    position_mm, rotation_deg = mount_error(mount_matrix(measured), TRUE_T)
+    assert position_mm < 1.0 and rotation_deg < 0.2, (position_mm, rotation_deg)
+
+
+def test_a_board_out_of_view_fails_naming_it(capsys):
+    code = hand_eye_main(["--board-at", "0.45,0.45,0.1", "--views", "6"])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert "board 'board'" in err and "detected in 0 of" in err, err
