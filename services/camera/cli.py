@@ -27,6 +27,7 @@ import numpy as np
 from common.cli import command, known_start_pose
 from common.config import Config, add_config_args, config_from_args
 from common.messages import RgbdFrame
+from common.robot import select_model
 from common.scene import SceneError, load_scene, scene_names
 
 
@@ -59,7 +60,9 @@ def _parse(parser: argparse.ArgumentParser, argv: list[str], frames: int,
     args = parser.parse_args(argv)
     if args.frames < 1:
         parser.error("--frames must be at least 1")
-    return args, config_from_args(args)
+    config = config_from_args(args)
+    select_model(config.robot.model, config.robot.camera_mount)  # the camera's kinematics
+    return args, config
 
 
 def _simulated_frames(args: argparse.Namespace, config: Config

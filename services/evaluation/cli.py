@@ -23,6 +23,7 @@ from common.cli import command
 from common.config import add_config_args, config_from_args
 from common.log import setup_logging
 from common.pipeline import PerceptionError
+from common.robot import select_model
 from common.scene import SceneError, load_scene, scene_names
 from services.evaluation.pipeline import EvaluationError, evaluate
 from services.evaluation.report import plot_scene
@@ -73,7 +74,9 @@ def _parse(parser: argparse.ArgumentParser, argv: list[str], runs_help: str,
     add_config_args(parser)
     args = parser.parse_args(argv)
     setup_logging("eval")
-    return args, config_from_args(args)
+    config = config_from_args(args)
+    select_model(config.robot.model, config.robot.camera_mount)  # IK's and the camera's arm
+    return args, config
 
 
 @command("surfpath eval", USAGE_ERRORS)
@@ -106,6 +109,7 @@ def thesis_main(argv: list[str]) -> int:
     setup_logging("eval")
     t0 = time.perf_counter()
     config = config_from_args(args)
+    select_model(config.robot.model, config.robot.camera_mount)
     table = run_table(config, args.runs, args.seed, args.mode,
                       progress=lambda line: print(line, flush=True))
     print(format_table(table))
