@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import socket
 import subprocess
@@ -115,3 +116,38 @@ def wait_until(predicate, timeout: float = 10.0, interval: float = 0.02) -> bool
             return True
         time.sleep(interval)
     return predicate()
+
+
+@pytest.fixture
+def stack_factory(tmp_path: Path):
+    """Start every service of compose.yaml under supervisord on a free port, with the
+    given scene and extra environment; returns (stack, bus) once all are ready."""
+    from services.session.up import Stack, bus_env_for, load_compose, select
+
+    started: list[Stack] = []
+
+    def start(scene: str, extra: dict[str, str] | None = None):
+        port = free_port()
+        config = load_config(overrides=bus_overrides(port), env={})
+        env = bus_env_for(config)
+        env.update({"SURFPATH__CAMERA__SCENE": json.dumps(scene),
+                    "SURFPATH__RECORDER__DIRECTORY": json.dumps(str(tmp_path / "rec")),
+                    "SURFPATH__SESSION__PATHS_DIRECTORY": json.dumps(str(tmp_path / "paths")),
+                    "SURFPATH__SHOTS__DIRECTORY": json.dumps(str(tmp_path / "inspections")),
+                    "SURFPATH__SESSION__STEP_TIMEOUT_S": "20",
+                    "SURFPATH__MOTION__SIM_SPEED": "5"})
+        env.update(extra or {})
+        stack = Stack(select(load_compose(), []), env, log_file=tmp_path / "services.log")
+        stack.start()
+        started.append(stack)
+        bus = Bus(config, "test")
+        missing = set(stack.services)
+        deadline = time.monotonic() + 120
+        while missing and time.monotonic() < deadline:
+            missing = stack.wait_ready(bus, 1.0)
+        assert not missing, (tmp_path / "services.log").read_text()[-4000:]
+        return stack, bus
+
+    yield start
+    for stack in started:
+        stack.stop()

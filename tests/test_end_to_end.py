@@ -19,11 +19,8 @@ import numpy as np
 import pytest
 from mcap.stream_reader import StreamReader
 
-from common.bus import Bus
-from common.config import load_config
-from conftest import ROOT, bus_overrides, free_port
+from conftest import ROOT
 from services.session.client import run_session
-from services.session.up import Stack, bus_env_for, load_compose, select
 from services.targets.paths import load_path
 
 pytestmark = pytest.mark.slow
@@ -41,37 +38,6 @@ def _channels_and_counts(mcap: Path) -> dict[str, int]:
                 topic = channels[record.channel_id]
                 counts[topic] = counts.get(topic, 0) + 1
     return counts
-
-
-@pytest.fixture
-def stack_factory(tmp_path: Path):
-    started: list[Stack] = []
-
-    def start(scene: str, extra: dict[str, str] | None = None):
-        port = free_port()
-        config = load_config(overrides=bus_overrides(port), env={})
-        env = bus_env_for(config)
-        env.update({"SURFPATH__CAMERA__SCENE": json.dumps(scene),
-                    "SURFPATH__RECORDER__DIRECTORY": json.dumps(str(tmp_path / "rec")),
-                    "SURFPATH__SESSION__PATHS_DIRECTORY": json.dumps(str(tmp_path / "paths")),
-                    "SURFPATH__SHOTS__DIRECTORY": json.dumps(str(tmp_path / "inspections")),
-                    "SURFPATH__SESSION__STEP_TIMEOUT_S": "20",
-                    "SURFPATH__MOTION__SIM_SPEED": "5"})
-        env.update(extra or {})
-        stack = Stack(select(load_compose(), []), env, log_file=tmp_path / "services.log")
-        stack.start()
-        started.append(stack)
-        bus = Bus(config, "test")
-        missing = set(stack.services)
-        deadline = time.monotonic() + 120
-        while missing and time.monotonic() < deadline:
-            missing = stack.wait_ready(bus, 1.0)
-        assert not missing, (tmp_path / "services.log").read_text()[-4000:]
-        return stack, bus
-
-    yield start
-    for stack in started:
-        stack.stop()
 
 
 def test_demo_command_runs_a_full_inspection(tmp_path: Path):
