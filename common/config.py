@@ -142,7 +142,16 @@ class CameraConfig:
     bag_file: str = param("", doc="RealSense recording to play back, .bag or .db3 "
                               "(backend bag; surfpath camera record writes one)")
     serial: str = param("", doc="RealSense serial number; empty: the first device")
+    sim_mount: list[float] = param([], doc="the mount the simulated camera really has, as "
+                                   "robot.camera_mount; frames are still posed with "
+                                   "robot.camera_mount, as a real camera's are (a camera to "
+                                   "calibrate); empty: robot.camera_mount")
     noise: NoiseConfig = field(default_factory=NoiseConfig)
+
+    def __post_init__(self) -> None:
+        if len(self.sim_mount) not in (0, 6):
+            raise ConfigError(f"camera.sim_mount: expected none or 6 numbers [x, y, z, roll, "
+                              f"pitch, yaw], got {len(self.sim_mount)}")
 
 
 @dataclass

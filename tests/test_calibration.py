@@ -23,6 +23,7 @@ from services.calibration.handeye import (
     view_poses,
 )
 from services.camera.sim import SimulatedCamera
+from services.session.client import run_session
 
 CONFIG = load_config(env={})
 # the default mount moved by (3, 4, 0) mm and turned 1 deg about a tilted axis
@@ -64,11 +65,11 @@ def test_the_command_recovers_the_true_mount_and_writes_a_loadable_config(tmp_pa
     out = tmp_path / "mount.toml"
     assert mount_error(mount_matrix(CONFIG.robot.camera_mount), TRUE_T)[0] == pytest.approx(
         5.0, abs=1e-9)
-    code = hand_eye_main(["--true-mount", ",".join(repr(v) for v in TRUE_MOUNT),
-                          "--views", "12", "--out", str(out)])
+    code = hand_eye_main(["--set", f"camera.sim_mount={TRUE_MOUNT!r}", "--views", "12",
+                          "--out", str(out)])
     printed = capsys.readouterr().out
     assert code == 0, printed
-    assert "<- kept" in printed and "from the true mount" in printed
+    assert "<- kept" in printed and "true mount (camera.sim_mount)" in printed
     measured = load_config(out, env={}).robot.camera_mount
     position_mm, rotation_deg = mount_error(mount_matrix(measured), TRUE_T)
     assert position_mm < 1.0 and rotation_deg < 0.2, (position_mm, rotation_deg)
@@ -79,3 +80,51 @@ def test_a_board_out_of_view_fails_naming_it(capsys):
     err = capsys.readouterr().err
     assert code == 2
     assert "board 'board'" in err and "detected in 0 of" in err, err
+
+
+def test_a_shots_folder_without_its_images_fails_naming_the_shot(tmp_path, capsys):
+    assert hand_eye_main(["--shots", str(tmp_path)]) == 2
+    assert "no shots/index.json" in capsys.readouterr().err
+    (tmp_path / "shots").mkdir()
+    (tmp_path / "shots" / "index.json").write_text(
+        '{"shots": [{"target": 3, "q": [0, 0, 0, 0, 0, 0, 0], "K": [[1, 0, 0], [0, 1, 0], '
+        '[0, 0, 1]], "color": "0003_color.png"}]}')
+    assert hand_eye_main(["--shots", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "shot of target 3" in err and "0003_color.png" in err, err
+
+
+def test_a_camera_off_its_configured_mount_sees_from_the_true_one_posed_by_the_configured():
+    from common.robot import CAMERA_FRAME, PandaModel
+
+    scene = load_scene("calibration")
+    q = np.array(CONFIG.start_poses["down_med"].joints)
+    true = SimulatedCamera(scene, CONFIG.camera, occlude_robot=False, camera_mount=TRUE_MOUNT)
+    frame = true.render(q)
+    np.testing.assert_array_equal(frame.T_world_camera, PandaModel().fk(q, CAMERA_FRAME))
+    truth = SimulatedCamera(scene, CONFIG.camera, occlude_robot=False).render_at(
+        PandaModel(camera_mount=TRUE_MOUNT).fk(q, CAMERA_FRAME))
+    np.testing.assert_array_equal(frame.color, truth.color)
+
+
+@pytest.mark.slow
+def test_through_the_services_the_replayed_views_calibrate_the_camera(stack_factory, tmp_path,
+                                                                      capsys):
+    # The stack's simulated camera sits at the true mount; everything else believes the
+    # default. The views go out as a path, the session replays it with a shot at each.
+    views = tmp_path / "views.npz"
+    assert hand_eye_main(["--write-path", str(views), "--views", "12"]) == 0
+    _, bus = stack_factory("calibration", {"SURFPATH__CAMERA__SIM_MOUNT": repr(TRUE_MOUNT),
+                                           "SURFPATH__MOTION__SIM_SPEED": "10"})
+    final = run_session(bus, "replay", {"yes": True, "execute": True, "path": str(views),
+                                        "offset": [0.0, 0.0, 0.0]}, timeout=60, echo=lambda s: None)
+    assert final.state == "done", final.message
+    summary = final.outcome["summary"]
+    assert summary["shots_taken"] == summary["executed_targets"] >= 6, summary
+    out = tmp_path / "mount.toml"
+    capsys.readouterr()
+    code = hand_eye_main(["--shots", summary["inspection_folder"], "--out", str(out)])
+    assert code == 0, capsys.readouterr().err
+    measured = load_config(out, env={}).robot.camera_mount
+    position_mm, rotation_deg = mount_error(mount_matrix(measured), TRUE_T)
+    assert position_mm < 1.0 and rotation_deg < 0.2, (position_mm, rotation_deg)

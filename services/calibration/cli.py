@@ -1,8 +1,8 @@
 """`surfpath calibrate hand-eye`: measure the camera mount (`robot.camera_mount`).
 
     surfpath calibrate hand-eye [--scene calibration] [--views N] [--distance M]
-                                [--board-at X,Y,Z] [--true-mount X,Y,Z,R,P,Y]
-                                [--method NAME] [--out FILE.toml] [--config FILE]
+                                [--board-at X,Y,Z] [--out FILE.toml] [--config FILE]
+                                [--write-path FILE.npz | --shots DIR]
 
 Poses the camera around the ChArUco board at N views (`handeye.view_poses`, each checked
 with IK and collisions against the scene; unreachable ones are left out), takes a colour
@@ -11,24 +11,30 @@ OpenCV's calibrateHandEye and keeps the one with the smallest residual. Prints t
 the residuals of every method, and how far the mount is from the configured one; `--out`
 writes it as a config file (`[robot] camera_mount = [...]`) for `--config`.
 
-The arm and camera are the simulation's, driven in this process: the simulated arm is
-put at each IK solution and the simulated camera renders the scene's board (a textured
-plane), from `--true-mount` when given (a camera whose real mount differs from the
-configured one), else from the configured mount. Driving the arm through the motion
-service, a Franka arm or a RealSense, and reading the frames from a recording, are not
-done yet.
+Two ways to take the views:
+- in this process (the default): the simulated arm is put at each IK solution and the
+  simulated camera renders the scene's board (a textured plane), from `camera.sim_mount`
+  when set (a camera whose real mount differs from the configured one), else from the
+  configured mount;
+- through the services, on whatever arm and camera they drive (tested on the simulated
+  ones): `--write-path FILE`
+  saves the views as a path, `surfpath inspect --replay FILE` executes it and takes a
+  shot at every view (docs/shots.md), and `--shots DIR` calibrates from the inspection
+  folder's images and settled joints.
+The board's geometry is the scene's (`--scene`). Reading an MCAP recording is not done.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from common.charuco import BoardError
+from common.charuco import BoardError, BoardSpec
 from common.cli import UsageError, command
 from common.config import Config, add_config_args, config_from_args
 from common.geometry import matrix_to_pose7, rpy_matrix, transform
@@ -79,46 +85,50 @@ def _numbers(text: str, n: int, what: str) -> list[float]:
     return values
 
 
-def calibrate(config: Config, scene: Scene, views: int, distance_m: float,
-              centre: np.ndarray | None = None,
-              true_mount: list[float] | None = None) -> Calibration:
-    """Views of the scene's board from the simulated arm, and the mount they give."""
-    from services.camera.sim import SimulatedCamera
+def scene_board(scene: Scene) -> tuple[str, Texture, BoardSpec]:
+    """The scene's (first) calibration board: its name, texture and spec."""
+    for obj in scene.objects:
+        for texture in obj.boards():
+            assert texture.board is not None
+            return obj.name, texture, texture.board
+    raise CalibrationError(f"scene {scene.name!r} has no calibration board "
+                           f"(a 'charuco' object)")
+
+
+def plan_views(config: Config, scene: Scene, centre: np.ndarray, views: int,
+               distance_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """The reachable view poses around `centre` ((M, 4, 4) camera poses) and the joints
+    that reach them ((M, 7)), checked with IK and collisions against the scene."""
     from services.motion.collision import CollisionChecker, obstacles_from_scene
     from services.motion.ik import IkSettings, IkSolver
 
-    boards = scene.boards()
-    if not boards:
-        raise CalibrationError(f"scene {scene.name!r} has no calibration board "
-                               f"(a 'charuco' object)")
-    texture = boards[0]
-    assert texture.board is not None
-    name = next(o.name for o in scene.objects if o.texture is texture)
-    centre = board_centre(texture) if centre is None else centre
     T_views = view_poses(centre, views, distance_m)
     solver = IkSolver(IkSettings.from_config(config.motion),
                       collision=CollisionChecker(obstacles_from_scene(scene)))
     q_start = np.array(config.start_poses[scene.start_pose].joints)
     ik = solver.solve_path(matrix_to_pose7(T_views), "camera", q_start)
-    q_views = ik.q[ik.reachable]
-    if len(q_views) < MIN_VIEWS:
-        raise CalibrationError(f"only {len(q_views)} of {views} views of board {name!r} are "
-                               f"reachable (need {MIN_VIEWS}): {ik.reasons[0] or ''}")
-    camera = SimulatedCamera(scene, config.camera, camera_mount=true_mount)
+    if ik.reachable.sum() < MIN_VIEWS:
+        raise CalibrationError(f"only {ik.reachable.sum()} of {views} views around "
+                               f"{np.round(centre[:3, 3], 3).tolist()} are reachable (need "
+                               f"{MIN_VIEWS}): {next(r for r in ik.reasons if r)}")
+    return T_views[ik.reachable], ik.q[ik.reachable]
+
+
+def solve(name: str, board: BoardSpec, frames: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
+          planned: int) -> Calibration:
+    """The mount from frames (joints q, RGB image, K) of the board."""
     hand = PandaModel()
     T_base_hand, seen = [], []
-    for q in q_views:
-        frame = camera.render(q)
-        view: BoardView | None = detect_board(frame.color, texture.board, frame.K)
+    for q, rgb, K in frames:
+        view: BoardView | None = detect_board(rgb, board, K)
         if view is not None:
             T_base_hand.append(hand.fk(q, HAND_FRAME))
             seen.append(view.T_camera_board)
     if len(seen) < MIN_VIEWS:
         raise CalibrationError(
-            f"board {name!r} ({texture.board.squares[0]} x {texture.board.squares[1]} ChArUco, "
-            f"{texture.board.dictionary}) was detected in {len(seen)} of {len(q_views)} "
-            f"views (need {MIN_VIEWS}): is it in view around "
-            f"{np.round(centre[:3, 3], 3).tolist()}?")
+            f"board {name!r} ({board.squares[0]} x {board.squares[1]} ChArUco, "
+            f"{board.dictionary}) was detected in {len(seen)} of {len(frames)} views "
+            f"(need {MIN_VIEWS}): is it in view where the views look?")
     A, B = np.array(T_base_hand), np.array(seen)
     mounts, failed = {}, {}
     for method in METHODS:
@@ -130,8 +140,66 @@ def calibrate(config: Config, scene: Scene, views: int, distance_m: float,
         raise CalibrationError("every hand-eye method failed: " + "; ".join(failed.values()))
     errors = {method: residuals(A, B, X) for method, X in mounts.items()}
     best = min(mounts, key=lambda m: errors[m].summary()["position_rms_mm"])
-    return Calibration(best, mounts[best], errors, mounts, failed, len(seen), views,
-                       len(q_views))
+    return Calibration(best, mounts[best], errors, mounts, failed, len(seen), planned,
+                       len(frames))
+
+
+def calibrate(config: Config, scene: Scene, views: int, distance_m: float,
+              centre: np.ndarray | None = None) -> Calibration:
+    """Views of the scene's board from the simulated arm, and the mount they give."""
+    from services.camera.sim import SimulatedCamera
+
+    name, texture, board = scene_board(scene)
+    centre = board_centre(texture) if centre is None else centre
+    _, q_views = plan_views(config, scene, centre, views, distance_m)
+    camera = SimulatedCamera(scene, config.camera, camera_mount=config.camera.sim_mount or None)
+    frames = []
+    for q in q_views:
+        frame = camera.render(q)
+        frames.append((q, frame.color, frame.K))
+    return solve(name, board, frames, views)
+
+
+def read_shots(directory: Path) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """(q, RGB image, K) of every shot in an inspection folder (docs/shots.md)."""
+    from PIL import Image
+
+    shots = directory / "shots" if (directory / "shots").is_dir() else directory
+    index = shots / "index.json"
+    if not index.is_file():
+        raise CalibrationError(f"{directory}: no shots/index.json (an inspection folder)")
+    try:
+        entries = json.loads(index.read_text())["shots"]
+    except (ValueError, KeyError) as exc:
+        raise CalibrationError(f"{index}: not a shots index ({exc})") from None
+    frames = []
+    for entry in entries:
+        where = f"{index}: shot of target {entry.get('target', '?')}"
+        try:
+            q = np.array(entry["q"], dtype=float)
+            K = np.array(entry["K"], dtype=float)
+            with Image.open(shots / entry["color"]) as image:
+                rgb = np.asarray(image.convert("RGB"))
+        except KeyError as exc:
+            raise CalibrationError(f"{where}: no {exc}") from None
+        except OSError as exc:
+            raise CalibrationError(f"{where}: {exc}") from None
+        if q.shape != (7,) or K.shape != (3, 3):
+            raise CalibrationError(f"{where}: q {q.shape} and K {K.shape}, expected (7,) "
+                                   f"and (3, 3)")
+        frames.append((q, rgb, K))
+    return frames
+
+
+def write_views_path(path: Path, scene: Scene, T_views: np.ndarray, q_views: np.ndarray,
+                     distance_m: float) -> Path:
+    """The views as a saved path, for `surfpath inspect --replay` on the services."""
+    from services.targets.generate import targets_from_camera_poses
+    from services.targets.paths import SavedPath, new_metadata, save_path
+
+    targets = targets_from_camera_poses(matrix_to_pose7(T_views), distance_m)
+    return save_path(path, SavedPath(targets, new_metadata(scene.name, source="calibration"),
+                                     q_views))
 
 
 def mount_toml(config: Config, calibration: Calibration) -> str:
@@ -155,9 +223,14 @@ def hand_eye_main(argv: list[str] | None) -> int:
                         help="camera distance from the board centre (m)")
     parser.add_argument("--board-at", metavar="X,Y,Z",
                         help="board centre in the base frame, face up (default: the scene's)")
-    parser.add_argument("--true-mount", metavar="X,Y,Z,R,P,Y",
-                        help="simulation: the mount the camera really has (m, rad)")
     parser.add_argument("--out", type=Path, help="write the mount to this config file")
+    source = parser.add_mutually_exclusive_group()
+    source.add_argument("--write-path", type=Path, metavar="FILE.npz",
+                          help="only plan the views and save them as a path, for surfpath "
+                               "inspect --replay on the services")
+    source.add_argument("--shots", type=Path, metavar="DIR",
+                          help="calibrate from the shots of an inspection folder (a "
+                               "replayed --write-path) instead of the simulated arm")
     add_config_args(parser)
     args = parser.parse_args(argv)
     if not 3 <= args.views <= 200:
@@ -167,9 +240,20 @@ def hand_eye_main(argv: list[str] | None) -> int:
     scene = load_scene(args.scene)
     centre = (None if args.board_at is None
               else transform(t=_numbers(args.board_at, 3, "--board-at")))
-    true_mount = (None if args.true_mount is None
-                  else _numbers(args.true_mount, 6, "--true-mount"))
-    result = calibrate(config, scene, args.views, args.distance, centre, true_mount)
+    if args.write_path is not None:
+        name, texture, _ = scene_board(scene)
+        T_views, q_views = plan_views(config, scene, board_centre(texture) if centre is None
+                                      else centre, args.views, args.distance)
+        written = write_views_path(args.write_path, scene, T_views, q_views, args.distance)
+        print(f"wrote {written}: {len(q_views)} reachable views of board {name!r} "
+              f"({args.views} asked for)")
+        return 0
+    if args.shots is not None:
+        name, _, board = scene_board(scene)
+        frames = read_shots(args.shots)
+        result = solve(name, board, frames, len(frames))
+    else:
+        result = calibrate(config, scene, args.views, args.distance, centre)
     print(f"views: {result.views} saw the board of {result.reachable} reachable "
           f"({result.planned} asked for)")
     print(f"{'method':<11} {'rms mm':>8} {'max mm':>8} {'rms deg':>8} {'max deg':>8}")
@@ -185,9 +269,10 @@ def hand_eye_main(argv: list[str] | None) -> int:
           "roll pitch yaw (rad)")
     moved = mount_error(mount_matrix(config.robot.camera_mount), result.T_hand_camera)
     print(f"from the configured mount: {moved[0]:.3f} mm, {moved[1]:.4f} deg")
-    if true_mount is not None:
-        off = mount_error(mount_matrix(true_mount), result.T_hand_camera)
-        print(f"from the true mount: {off[0]:.3f} mm, {off[1]:.4f} deg")
+    if config.camera.sim_mount and args.shots is None:
+        off = mount_error(mount_matrix(config.camera.sim_mount), result.T_hand_camera)
+        print(f"from the simulated camera's true mount (camera.sim_mount): {off[0]:.3f} mm, "
+              f"{off[1]:.4f} deg")
     if args.out is not None:
         args.out.write_text(mount_toml(config, result))
         print(f"wrote {args.out} (use it with --config {args.out})")

@@ -40,7 +40,8 @@ def make_backend(config: Config, backend: str, scene: str, bag_file: str) -> Any
     if backend == "sim":
         from services.camera.sim import SimulatedCamera
 
-        return SimulatedCamera(load_scene(scene), config.camera)
+        return SimulatedCamera(load_scene(scene), config.camera,
+                               camera_mount=config.camera.sim_mount or None)
     from services.camera.realsense import RealSenseCamera
 
     return RealSenseCamera(config.camera, bag_file=bag_file if backend == "bag" else None)

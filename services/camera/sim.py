@@ -79,8 +79,10 @@ class SimulatedCamera:
         self.scene = scene
         self.camera = camera
         # the mount the frames are rendered from (default: the selected one); another
-        # mount simulates a camera whose true mount differs from the configured one
+        # simulates a camera whose true mount differs from the configured one: its frames
+        # are then posed with the configured mount, as a real camera's are
         self.camera_mount = selected_mount() if camera_mount is None else tuple(camera_mount)
+        self._posed_by: PandaModel | None = None
         self.K, self.width, self.height = intrinsics(camera)
         self.nthreads = nthreads
         self.occlude_robot = occlude_robot
@@ -177,17 +179,24 @@ class SimulatedCamera:
         return CameraInfo(camera_id=c.camera_id, model=self.model_name, width=self.width,
                           height=self.height, K=self.K, depth_scale=DEPTH_SCALE, fps=c.fps,
                           depth_min_m=c.depth_min_m, depth_max_m=c.depth_max_m,
-                          T_hand_camera=hand_camera(self.camera_mount))
+                          T_hand_camera=hand_camera())
 
     def camera_pose(self, q: np.ndarray) -> np.ndarray:
-        return self.panda().fk(np.asarray(q, dtype=float), CAMERA_FRAME)
+        """The pose the frames at `q` are posed with: the configured mount's."""
+        if self.camera_mount == selected_mount():
+            return self.panda().fk(np.asarray(q, dtype=float), CAMERA_FRAME)
+        if self._posed_by is None:
+            self._posed_by = PandaModel()
+        return self._posed_by.fk(np.asarray(q, dtype=float), CAMERA_FRAME)
 
     def render(self, q: np.ndarray, seq: int = 0, stamp: float | None = None) -> RgbdFrame:
         """The frame seen with the arm at joint positions `q` (7 values, rad)."""
         q = np.asarray(q, dtype=float)
         if q.shape != (7,) or not np.isfinite(q).all():
             raise ValueError(f"q: expected 7 finite joint positions, got shape {q.shape}")
-        return self.render_at(self.camera_pose(q), seq=seq, stamp=stamp, q=q)
+        frame = self.render_at(self.panda().fk(q, CAMERA_FRAME), seq=seq, stamp=stamp, q=q)
+        frame.T_world_camera = self.camera_pose(q)
+        return frame
 
     def render_at(self, T_world_camera: np.ndarray, seq: int = 0, stamp: float | None = None,
                   q: np.ndarray | None = None) -> RgbdFrame:
