@@ -13,6 +13,7 @@ x-service: &service
     SURFPATH_CONFIG: ${SURFPATH_CONFIG:-}
     PYTHONUNBUFFERED: "1"
     OPENBLAS_NUM_THREADS: "1"   # spinning BLAS threads slowed the services' numpy 5x
+    MALLOC_ARENA_MAX: "2"       # one glibc heap per thread kept each thread's peak resident
   volumes:
     - ./recordings:/app/recordings
 

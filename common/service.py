@@ -5,9 +5,13 @@ from __future__ import annotations
 
 import argparse
 import collections
+import ctypes
+import ctypes.util
+import functools
 import logging
 import signal
 import threading
+import typing
 from collections.abc import Callable
 from typing import Any, Protocol
 
@@ -25,6 +29,25 @@ class Service(Protocol):
 
 
 ServiceFactory = Callable[[Bus, Config, argparse.Namespace], Service]
+
+
+def _malloc_trim() -> Callable[[], object] | None:
+    try:
+        return typing.cast(Callable[[], object], functools.partial(
+            ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").malloc_trim, 0))
+    except (OSError, AttributeError):  # not glibc: its allocator may return memory itself
+        return None
+
+
+_TRIM = _malloc_trim()
+
+
+def release_freed_memory() -> None:
+    """Give the heap's freed pages back to the system after a large transient working set
+    (a cloud's normals, a capture's frames). glibc keeps them otherwise, so a service's
+    resident memory would stay at the largest job it ever did, once per thread arena."""
+    if _TRIM is not None:
+        _TRIM()
 
 
 def stop_on_signals(log: logging.Logger) -> threading.Event:

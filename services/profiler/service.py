@@ -29,7 +29,7 @@ from common.messages import (
     Profiles,
 )
 from common.pipeline import PerceptionError
-from common.service import service_main
+from common.service import release_freed_memory, service_main
 from services.profiler.pipeline import ClusterResult, process_cloud, profile
 from services.profiler.profiles import ProfileError, parse_mode
 
@@ -151,6 +151,7 @@ class ProfilerService:
             self._store(entry)
         finally:
             self._arrived(cloud.request_id)
+            release_freed_memory()
 
     def cluster(self, cloud: PointCloud, params: PipelineConfig) -> Entry:
         t0 = time.perf_counter()

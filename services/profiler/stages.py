@@ -197,30 +197,36 @@ def fit_surface(points: np.ndarray, viewpoint: np.ndarray, radius: float, max_nn
     dist, idx = dist.reshape(n, k), idx.reshape(n, k)
     w = np.ones(n) if weights is None else np.asarray(weights, dtype=np.float64)
     idx = np.where(np.isfinite(dist), idx, 0)
-    offsets = points[idx] - points[:, None, :]  # (n, k, 3) neighbours about the point, once
-    w_idx = w[idx]
-    fits = []
-    for scale in SCALES:
-        inside = dist <= scale * radius
-        # neighbours come nearest first: a smaller scale needs only the first columns
-        width = max(int(inside.sum(axis=1).max()), 1)
-        fits.append(_fit_at(points, toward, offsets[:, :width],
-                            np.where(inside[:, :width], w_idx[:, :width], 0.0), fit))
-    residuals = np.stack([f[2] for f in fits])  # (scales, n), NaN where too few points
+    fitted = np.empty((len(SCALES), n, 3))
+    fitted_normals = np.empty((len(SCALES), n, 3))
+    residuals = np.empty((len(SCALES), n))  # NaN where too few points
+    # in blocks of points: the per-neighbour arrays of all points at once were about
+    # 100 MB of transient memory for a 10-frame capture
+    for block in range(0, n, FIT_BLOCK):
+        rows = slice(block, block + FIT_BLOCK)
+        offsets = points[idx[rows]] - points[rows, None, :]  # (b, k, 3) about each point
+        w_idx, block_dist = w[idx[rows]], dist[rows]
+        for i, scale in enumerate(SCALES):
+            inside = block_dist <= scale * radius
+            # neighbours come nearest first: a smaller scale needs only the first columns
+            width = max(int(inside.sum(axis=1).max()), 1)
+            fitted[i, rows], fitted_normals[i, rows], residuals[i, rows] = _fit_at(
+                points[rows], toward[rows], offsets[:, :width],
+                np.where(inside[:, :width], w_idx[:, :width], 0.0), fit)
     floor = np.where(np.isnan(residuals), np.inf, residuals).min(axis=0)
     chosen = np.full(n, -1)
-    for i, (_, _, res) in enumerate(fits):  # SCALES run from the largest down
+    for i, res in enumerate(residuals):  # SCALES run from the largest down
         ok = (chosen < 0) & np.isfinite(res) & (res <= SCALE_RESIDUAL * floor)
         chosen[ok] = i
     chosen[chosen < 0] = 0
-    rows = np.arange(n)
-    on_surface = np.stack([f[0] for f in fits])[chosen, rows]
-    normals = np.stack([f[1] for f in fits])[chosen, rows]
-    return SurfaceFit(on_surface, normals, np.sqrt(residuals[chosen, rows]))
+    every = np.arange(n)
+    return SurfaceFit(fitted[chosen, every], fitted_normals[chosen, every],
+                      np.sqrt(residuals[chosen, every]))
 
 
 SCALES = (1.0, 0.75, 0.55, 0.4)  # neighbourhood radii tried, as shares of normal_radius
 SCALE_RESIDUAL = 2.0  # a scale is kept while its residual variance is within this factor
+FIT_BLOCK = 256  # points fitted at once
 
 
 def _fit_at(points: np.ndarray, toward: np.ndarray, offsets: np.ndarray, w_nb: np.ndarray,

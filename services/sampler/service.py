@@ -18,7 +18,7 @@ from common.bus import Bus, BusError
 from common.config import Config
 from common.messages import CaptureRequest, MessageError, PointCloud, RgbdFrame
 from common.pipeline import PerceptionError, Timings
-from common.service import RequestLog, service_main
+from common.service import RequestLog, release_freed_memory, service_main
 from services.sampler.pipeline import frame_cloud, merge_samples
 from services.sampler.stages import FrameCloud
 
@@ -153,6 +153,12 @@ class SamplerService:
     # -- captures
 
     def _on_capture(self, request: CaptureRequest) -> None:
+        try:
+            self._capture(request)
+        finally:
+            release_freed_memory()  # the frames and their clouds are gone now
+
+    def _capture(self, request: CaptureRequest) -> None:
         most = self.config.admission.max_samples
         if request.samples > most:
             self.admission.refuse(request.request_id, "too_large", f"{request.samples} samples "
