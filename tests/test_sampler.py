@@ -169,3 +169,19 @@ def test_frames_of_one_pose_are_averaged_per_pixel_and_frames_of_two_concatenate
     moved[0, 3] += 0.05
     two = sample([frame(depths[6], T, 0), frame(depths[7], moved, 1)], cfg)
     assert len(two.points) == sum(two.sample_counts) > H * W
+
+
+def test_a_cloud_kept_only_as_counts_is_made_again_when_the_poses_differ():
+    from common.pipeline import Timings
+    from services.sampler.pipeline import frame_cloud, merge_samples
+
+    params = PipelineConfig()
+    depth = np.full((H, W), 500, np.uint16)
+    frames = [frame(depth, looking_down(0.5), 0), frame(depth, looking_down(0.5, x=0.45), 1)]
+    full = [frame_cloud(f, params, Timings()) for f in frames]
+    whole = merge_samples(frames, full, params, Timings())
+    counted = merge_samples(frames, [full[0].counted_only(), full[1]], params, Timings())
+    assert full[0].counted_only().count == len(full[0].points) > 0
+    assert whole.sample_counts == counted.sample_counts
+    np.testing.assert_array_equal(whole.points, counted.points)
+    assert len(whole.points) == sum(len(c.points) for c in full)  # concatenated, two poses

@@ -84,7 +84,7 @@ def merge_samples(frames: list[RgbdFrame], clouds: list[FrameCloud], params: Pip
     if all(c.valid_pixels == 0 for c in clouds):
         raise PerceptionError(f"no valid depth in any of the {len(frames)} frames "
                               f"(within {params.depth_trunc + params.manual_offset:.2f} m)")
-    counts = [len(c.points) for c in clouds]
+    counts = [c.count for c in clouds]
     if not any(counts):
         raise PerceptionError("everything was cropped away (trim_base, offset_y, offset_z)")
     with timings.stage("select"):
@@ -102,6 +102,9 @@ def merge_samples(frames: list[RgbdFrame], clouds: list[FrameCloud], params: Pip
             _crop(mean)
             points, colors = mean.cloud.points, mean.cloud.colors
         else:
+            # frames from several poses: a cloud whose points were dropped is made again
+            clouds = [frame_cloud(frames[i], params, timings)
+                      if i in kept and not c.has_points else c for i, c in enumerate(clouds)]
             points, colors = merge_clouds(clouds, kept)
     # The frames of one capture share a pose: the viewpoint is the first kept frame's camera.
     T = frames[kept[0]].T_world_camera

@@ -20,7 +20,7 @@ from common.messages import CaptureRequest, MessageError, PointCloud, RgbdFrame
 from common.pipeline import PerceptionError, Timings
 from common.service import RequestLog, release_freed_memory, service_main
 from services.sampler.pipeline import frame_cloud, merge_samples
-from services.sampler.stages import FrameCloud
+from services.sampler.stages import FrameCloud, same_pose
 
 log = logging.getLogger("sampler")
 
@@ -179,7 +179,11 @@ class SamplerService:
                 used = dataclasses.replace(frame, request_id=request.request_id)
                 sent.append(self._frame_sender.submit(self._used_frames.put, used))
                 frames.append(frame)
-                clouds.append(frame_cloud(frame, params, timings))
+                points = frame_cloud(frame, params, timings)
+                if not params.debug and same_pose([frames[0].T_world_camera,
+                                                   frame.T_world_camera]):
+                    points = points.counted_only()
+                clouds.append(points)
             if not frames:
                 raise PerceptionError("no frames")
             cloud = self.merged(request, frames, clouds, timings)

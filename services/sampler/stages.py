@@ -35,6 +35,22 @@ class FrameCloud:
     colors: np.ndarray  # (N, 3) uint8
     valid_pixels: int  # pixels with a depth return inside the truncation
     flying_pixels: int  # of those, dropped at depth discontinuities
+    dropped: int | None = None  # how many points there were, once they are dropped
+
+    @property
+    def count(self) -> int:
+        return len(self.points) if self.dropped is None else self.dropped
+
+    @property
+    def has_points(self) -> bool:
+        return self.dropped is None
+
+    def counted_only(self) -> FrameCloud:
+        """Its counts without its points: a capture from one pose merges the frames'
+        depths, not their clouds, and needs only the counts for its vote (ten clouds of
+        a 10-frame capture are about 70 MB)."""
+        return FrameCloud(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8),
+                          self.valid_pixels, self.flying_pixels, self.count)
 
 
 # Pixels within this many rows or columns of a pixel are its neighbourhood for the
