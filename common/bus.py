@@ -329,9 +329,12 @@ class Bus:
         return sub
 
     def subscribe_raw(self, key: str, handler: Callable[[tuple[str, bytes, Any]], None],
-                      stream: bool = False, queue_size: int = 64) -> Subscription:
-        """`handler((key, payload, SampleInfo))` for services that store bytes (the recorder)."""
-        sub = Subscription(self, key, None, handler, stream, queue_size, raw=True)
+                      stream: bool = False, queue_size: int = 64,
+                      accept: Callable[[adm.Received], bool] | None = None) -> Subscription:
+        """`handler((key, payload, SampleInfo))` for services that store bytes (the recorder);
+        a sample `accept` turns down is not even copied out of Zenoh."""
+        sub = Subscription(self, key, None, handler, stream, queue_size, raw=True,
+                           accept=accept)
         self._closables.append(sub)
         return sub
 

@@ -253,6 +253,31 @@ def test_capture_to_profiles_over_the_bus_with_debug_stages(make_bus, router):
     assert not seen.items["error"]
 
 
+def test_without_a_camera_query_the_capture_takes_the_next_frames_on_the_stream(
+        make_bus, router):
+    """A replay feeds the camera stream only: the sampler's query finds no camera and the
+    capture takes the frames published after it began, and only those it needs."""
+    config = load_config(overrides=_bus_overrides(router), env={})
+    frames = list(rendered("default", 5))
+    sampler, _ = start_services(make_bus, config)
+    player = make_bus("replay", config)
+    seen = Collector(player)
+    stream = player.publisher(player.keys.camera_frame("d435"), RgbdFrame, stream=False)
+    capture = player.publisher(player.keys.capture, CaptureRequest)
+    time.sleep(0.3)
+    stream.put(frames[0])  # before the capture: not one of its frames
+    time.sleep(0.2)
+    capture.put(CaptureRequest(request_id="c1", samples=3))
+    time.sleep(0.5)  # the query has found no camera by now
+    for frame in frames[1:]:
+        stream.put(frame)
+        time.sleep(0.05)
+    cloud = seen.wait("cloud")[0]
+    assert np.array_equal(cloud.points, sample(frames[1:4], config.pipeline).points)
+    assert not sampler._stream and sampler._wanted is None  # nothing held after it
+    assert not seen.items["error"]
+
+
 def test_degenerate_input_is_reported_never_a_crash(make_bus, router):
     config = load_config(overrides=_bus_overrides(router), env={})
     blank = rendered("default", 1)[0]

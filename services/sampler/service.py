@@ -24,7 +24,6 @@ from services.sampler.stages import FrameCloud, same_pose
 
 log = logging.getLogger("sampler")
 
-STREAM_BUFFER = 128  # raw frames kept while a capture waits on the stream
 CLOUDS_KEPT = 4  # merged clouds kept to send again (a few MB each)
 
 
@@ -38,7 +37,10 @@ class SamplerService:
         self._cond = threading.Condition()
         self._waiting = 0
         self._received = 0  # frames seen on the stream while some capture waited
-        self._stream: collections.deque = collections.deque(maxlen=STREAM_BUFFER)
+        # Frames of the stream kept while a capture may still fall back to it: at most the
+        # capture's own (key, count) from its start, none once the camera's query answers.
+        self._stream: collections.deque = collections.deque()
+        self._wanted: tuple[str, int] | None = None
         self.captures = 0
         # A capture asked for again (its cloud lost) gets the same cloud, not new frames.
         self._captures = RequestLog("sampler", bus.publisher(self.keys.cloud, PointCloud).put,
@@ -53,7 +55,8 @@ class SamplerService:
 
     def start(self) -> None:
         self.bus.subscribe_raw(self.keys.camera_frame("*"), self._on_frame, stream=True,
-                               queue_size=STREAM_BUFFER)
+                               queue_size=self.config.admission.max_samples,
+                               accept=lambda _: self._wanted is not None)
         self.admission = self.bus.commands(
             self.keys.capture, CaptureRequest, self._on_capture,
             per_sender=self.config.admission.captures_per_sender)
@@ -68,10 +71,12 @@ class SamplerService:
     def _on_frame(self, item: tuple[str, bytes, object]) -> None:
         key, payload, _ = item
         with self._cond:
-            if self._waiting:
-                self._stream.append((self._received, key, payload))
-                self._received += 1
-                self._cond.notify_all()
+            if self._wanted is None or self._wanted[0] != key:
+                return
+            self._stream.append((self._received, key, payload))
+            self._received += 1
+            self._wanted = (key, self._wanted[1] - 1) if self._wanted[1] > 1 else None
+            self._cond.notify_all()
 
     def acquire(self, request: CaptureRequest) -> Iterator[tuple[RgbdFrame, str]]:
         """`samples` consecutive frames as they arrive: from the camera's query, else (no
@@ -79,10 +84,15 @@ class SamplerService:
         with self._cond:
             self._waiting += 1
             first = self._received
+            self._wanted = (self.keys.camera_frame(request.camera_id), request.samples)
         try:
             got = 0
             try:
                 for frame in self._query(request):
+                    if not got:  # the camera answers: no fallback to the stream
+                        with self._cond:
+                            self._wanted = None
+                            self._stream.clear()
                     got += 1
                     yield frame, "query"
                     if got == request.samples:
@@ -101,6 +111,7 @@ class SamplerService:
             with self._cond:
                 self._waiting -= 1
                 if not self._waiting:
+                    self._wanted = None
                     self._stream.clear()
 
     def _query(self, request: CaptureRequest) -> Iterator[RgbdFrame]:
