@@ -11,11 +11,12 @@ the flood is sent. Then the same with ten times as many. The flooding client cou
 answers to its requests: every one must get a cloud or an error report naming it.
 
 Memory: the resident set of every service (its supervisord pid, children included),
-sampled every 0.1 s: before the floods (after the idle inspections and `WARM_CAPTURES`
-captures of the flood's size, so that the working set of one such capture is not
-counted as growth), its peak during
-each flood and its value 5 s after the last. The bound checked: no service grows by
-more than `GROWTH_LIMIT_MB` over its pre-flood value, at its peak or after.
+sampled every 0.1 s: its peak during `WARM_CAPTURES` captures of the flood's size with no
+flood (the working set one such capture needs, which the services give back after it),
+its value at rest before the floods, its peak during each flood and its value 5 s after
+the flood. The bound checked: no service's peak during a flood is more than
+`GROWTH_LIMIT_MB` above its peak of one such capture (or its value at rest, if higher),
+and 5 s after the flood none is more than `GROWTH_LIMIT_MB` above its value at rest.
 
     .venv/bin/python -m benchmarks.overload [--runs 3] [--captures 2000] [--quick]
 """
@@ -202,10 +203,11 @@ def run(runs: int, captures: int, quick: bool) -> dict[str, Any]:
         if missing:
             raise RuntimeError(f"not alive: {', '.join(sorted(missing))} (see {tmp}/services.log)")
         inspect(bus)  # warm-up: every service has loaded its models and served once
+        memory = Memory(stack)
         for _ in range(WARM_CAPTURES):  # and the sampler and profiler flood-sized ones
             warm_up_capture(bus)
+        one_capture = memory.peak()
         idle = [inspect(bus) for _ in range(runs)]
-        memory = Memory(stack)
         time.sleep(0.5)
         before = memory.now()
         floods = {}
@@ -218,7 +220,8 @@ def run(runs: int, captures: int, quick: bool) -> dict[str, Any]:
         return {"idle_s": [round(s, 2) for s, _ in idle],
                 "idle_states": [state for _, state in idle],
                 "idle_median_s": round(statistics.median(s for s, _ in idle), 2),
-                "rss_before_mb": before, "floods": floods, "restarted": restarted,
+                "rss_before_mb": before, "rss_one_capture_peak_mb": one_capture,
+                "floods": floods, "restarted": restarted,
                 "log": str(tmp / "services.log")}
     finally:
         if memory is not None:
@@ -240,8 +243,9 @@ def verdict(figures: dict[str, Any]) -> list[str]:
             problems.append(f"{name}: {f['flood']['unanswered']} flood requests got no answer "
                             f"(first: {f['flood']['unanswered_first']})")
         for service, before in figures["rss_before_mb"].items():
-            for when in ("rss_peak_mb", "rss_after_mb"):
-                grew = f[when].get(service, before) - before
+            working = max(before, figures["rss_one_capture_peak_mb"].get(service, before))
+            for when, base in (("rss_peak_mb", working), ("rss_after_mb", before)):
+                grew = f[when].get(service, base) - base
                 if grew > GROWTH_LIMIT_MB:
                     problems.append(f"{name}: {service} grew by {grew:.0f} MB ({when})")
     return problems
@@ -271,14 +275,16 @@ def main(argv: list[str] | None = None) -> int:
               f"{fl['answered']} of {fl['sent']} within {fl['answer_s']} s {fl['answers']}")
     names = list(figures["rss_before_mb"])
     header = "".join(f" {name + ' peak':>12} {'after':>7}" for name in figures["floods"])
-    print(f"{'service':<10} {'before':>7}{header}  (RSS, MB)")
+    print(f"{'service':<10} {'capture peak':>12} {'at rest':>7}{header}  (RSS, MB)")
     for service in names:
         row = "".join(f" {f['rss_peak_mb'].get(service, float('nan')):>12.1f} "
                       f"{f['rss_after_mb'].get(service, float('nan')):>7.1f}"
                       for f in figures["floods"].values())
-        print(f"{service:<10} {figures['rss_before_mb'][service]:>7.1f}{row}")
-    print(f"memory bound: every service within {GROWTH_LIMIT_MB:.0f} MB of its RSS before the "
-          "floods, at its peak and 5 s after")
+        print(f"{service:<10} {figures['rss_one_capture_peak_mb'].get(service, 0.0):>12.1f} "
+              f"{figures['rss_before_mb'][service]:>7.1f}{row}")
+    print(f"memory bound: every service's peak during a flood within {GROWTH_LIMIT_MB:.0f} MB "
+          f"of its peak in one {FLOOD_SAMPLES}-frame capture without one, and 5 s after the "
+          "flood within it of its resident memory at rest before")
     problems = verdict(figures)
     for problem in problems:
         print(f"FAIL: {problem}")
