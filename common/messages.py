@@ -553,6 +553,8 @@ class Profiles(Message):
     """Ordered surface profiles of the object: points, normals, and profile id per point."""
 
     TYPE = "Profiles"
+    VERSION = 2  # 2: surface_points, surface_normals
+    OLDEST_VERSION = 1
     stamp: float = field(default_factory=now)
     request_id: str
     mode: str
@@ -562,6 +564,9 @@ class Profiles(Message):
     normals: np.ndarray = array("float64", None, 3)
     profile_ids: np.ndarray = array("int32", None)
     viewpoint: np.ndarray = array("float64", 3)
+    # the object's voxels the profiles were cut from, for the views strategy's cover
+    surface_points: np.ndarray | None = array("float64", None, 3, optional=True)
+    surface_normals: np.ndarray | None = array("float64", None, 3, optional=True)
     session_id: str = ""
     iteration: int = 0
     parameters: Params = field(default_factory=dict)  # the request's overrides, passed on
@@ -572,6 +577,10 @@ class Profiles(Message):
             raise self.error("profile_ids", "points, normals and profile_ids differ in length")
         if len(self.axes) != len(self.slice_indices):
             raise self.error("axes", "axes and slice_indices differ in length")
+        if (self.surface_points is None) != (self.surface_normals is None) or (
+                self.surface_points is not None and self.surface_normals is not None
+                and len(self.surface_points) != len(self.surface_normals)):
+            raise self.error("surface_normals", "surface points and normals differ")
 
 
 @dataclass(kw_only=True)

@@ -152,16 +152,23 @@ class ProfileState:
     edge_points: int = 0
 
 
-def _object(s: ProfileState) -> None:
-    r, p = s.result, s.params
-    chosen = r.selected
-    if s.cluster_ids:
+def object_surface(result: ClusterResult, cluster_ids: list[int],
+                   params: PipelineConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The object's voxels and normals: the clusters `cluster_ids` names (empty: the
+    default pick)."""
+    chosen = result.selected
+    if cluster_ids:
         try:
-            chosen = stages.select_clusters(r.summary, r.viewpoint, r.view_axis,
-                                            p.cluster_centered, p.cluster_idx, s.cluster_ids)
+            chosen = stages.select_clusters(result.summary, result.viewpoint, result.view_axis,
+                                            params.cluster_centered, params.cluster_idx,
+                                            cluster_ids)
         except ValueError as exc:
             raise PerceptionError(str(exc)) from None
-    s.points, s.normals = r.object_points(chosen)
+    return result.object_points(chosen)
+
+
+def _object(s: ProfileState) -> None:
+    s.points, s.normals = object_surface(s.result, s.cluster_ids, s.params)
 
 
 def _profiles(s: ProfileState) -> None:

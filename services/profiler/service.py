@@ -30,7 +30,7 @@ from common.messages import (
 )
 from common.pipeline import PerceptionError
 from common.service import service_main
-from services.profiler.pipeline import ClusterResult, process_cloud, profile
+from services.profiler.pipeline import ClusterResult, object_surface, process_cloud, profile
 from services.profiler.profiles import ProfileError, parse_mode
 
 log = logging.getLogger("profiler")
@@ -230,6 +230,7 @@ class ProfilerService:
             self._store(entry)
         hook = self._hook(entry.cloud) if params.debug else None
         found, timings = profile(entry.result, request.mode, request.cluster_ids, params, hook)
+        surface, surface_normals = object_surface(entry.result, request.cluster_ids, params)
         points = np.concatenate([p.points for p in found])
         normals = np.concatenate([p.normals for p in found])
         ids = np.concatenate([np.full(len(p.points), i, np.int32) for i, p in enumerate(found)])
@@ -239,7 +240,9 @@ class ProfilerService:
         return Profiles(request_id=request.request_id, mode=request.mode,
                         axes=[p.axis for p in found], slice_indices=[p.slice_index for p in found],
                         points=points, normals=normals, profile_ids=ids,
-                        viewpoint=entry.result.viewpoint, session_id=request.session_id,
+                        viewpoint=entry.result.viewpoint, surface_points=surface.astype(float),
+                        surface_normals=surface_normals.astype(float),
+                        session_id=request.session_id,
                         iteration=request.iteration, parameters=request.parameters,
                         timings_ms={k: round(v, 3) for k, v in timings.items()})
 
