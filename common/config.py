@@ -76,6 +76,16 @@ class PipelineConfig:
     tgt_preview: bool = param(True, doc="show targets before moving")
     z_offset: float = param(0.25, lo=0.05, hi=2.0, doc="standoff from the surface (m)")
     coord_skip: int = param(2, lo=0, hi=100, doc="keep every (coord_skip+1)-th target")
+    strategy: str = param("profiles", choices=("profiles", "views"),
+                          doc="targets: profiles (Algorithm 2, along every profile) or views "
+                              "(the fewest views that inspect the profiled surface under "
+                              "[inspection], ordered for a short tour)")
+    views_overlap: float = param(0.2, lo=0.0, hi=0.9,
+                                 doc="views: share of a view's used image width and height "
+                                     "shared with its neighbours")
+    views_grid: float = param(0.04, lo=0.005, hi=1.0,
+                              doc="views: candidates besides the profile targets, one per "
+                                  "cube of this size on the surface (m)")
     tgt_motion_delay: float = param(0.0, lo=0.0, hi=60.0, doc="dwell at each target (s)")
     tgt_save: bool = param(True, doc="save the path after the run")
     debug: bool = param(False, doc="publish every stage's intermediate cloud")

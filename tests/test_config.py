@@ -63,6 +63,7 @@ def _write(tmp_path: Path, text: str) -> Path:
     ("[pipeline]\nspacing = 'wide'\n", "pipeline.spacing"),
     ("[pipeline]\nsamples = 0\n", "pipeline.samples"),
     ("[pipeline]\ntgt_reverse = 1\n", "pipeline.tgt_reverse"),
+    ("[pipeline]\nstrategy = 'fewest'\n", "pipeline.strategy"),
     ("[pipeline]\ntgt_coord_samples = 3\n", "pipeline.tgt_coord_samples"),  # read nowhere
     ("[motion]\nunreachable_policy = 'ignore'\n", "motion.unreachable_policy"),
     ("[camera.noise]\nstrobe_duty = 1.5\n", "camera.noise.strobe_duty"),

@@ -8,7 +8,10 @@ import msgpack
 import numpy as np
 
 from common import messages as m
+from common.config import InspectionConfig
+from services.evaluation.score import CameraModel
 from services.targets.generate import TargetParams, plan_targets, stitch_targets
+from services.targets.views import plan_views
 from tests.conftest import start_service, stop_service, wait_until
 from tests.test_targets import plane_profiles
 
@@ -100,6 +103,31 @@ def test_service_publishes_stitches_and_reports(port, make_bus):
         assert r7.parameters["z_offset"] == 0.3 and r7.parameters["coord_skip"] == 0
         assert np.allclose(r7.camera_poses, want.camera_poses)
         assert proc.poll() is None
+    finally:
+        log = stop_service(proc)
+    assert "Traceback" not in log, log
+
+
+def test_with_strategy_views_the_service_publishes_the_covering_views(port, make_bus):
+    proc = start_service("targets", port, env={"SURFPATH__PIPELINE__STRATEGY": "views"})
+    try:
+        bus = make_bus("test")
+        got: list[m.InspectionTargets] = []
+        bus.subscribe(bus.keys.targets, m.InspectionTargets, got.append)
+        pub = bus.publisher(bus.keys.profiles, m.Profiles)
+        assert not bus.wait_for_services(["targets"], timeout=20), stop_service(proc)
+        pts, normals, ids = plane_profiles()
+        profiles = _profiles("v1", pts, normals, ids)
+        pub.put(profiles)
+        assert wait_until(lambda: len(got) == 1, 20), stop_service(proc)
+        params = TargetParams(strategy="views")
+        expected = plan_views(pts, normals, ids, params, CameraModel.default(),
+                              InspectionConfig(), profiles.viewpoint)
+        assert got[0].parameters["strategy"] == "views"
+        assert np.allclose(got[0].camera_poses, expected.camera_poses)
+        assert np.array_equal(got[0].profile_ids, expected.profile_ids)
+        assert got[0].parameters["candidates"] == expected.counts["candidates"]
+        assert 0 < len(expected) < len(plan_targets(pts, normals, ids, params)) / 4
     finally:
         log = stop_service(proc)
     assert "Traceback" not in log, log

@@ -9,5 +9,6 @@ Outputs: `targets/targets` (InspectionTargets): camera and TCP poses (N x 7, wor
 
 The algorithm lives in plain functions: `generate` (camera/TCP poses, the whole plan),
 `filters` (anomaly vote, trim, close targets, coord_skip), `ordering` (serpentine order,
-path length, auto-mode stitching) and `paths` (saved path files).
+path length, auto-mode stitching), `views` (`pipeline.strategy = "views"`: the fewest
+views that inspect the profiled surface, toured) and `paths` (saved path files).
 """

@@ -36,6 +36,7 @@ R_WORLD_CAMERA_DOWN = np.array([[0.0, -1.0, 0.0],
                                 [0.0, 0.0, -1.0]])
 
 ORDERS = ("serpentine", "profile")
+STRATEGIES = ("profiles", "views")
 
 
 class TargetError(ValueError):
@@ -53,6 +54,9 @@ class TargetParams:
     tgt_final_trim: float = PipelineConfig.tgt_final_trim
     vote_tolerance: float | None = None  # m; None: spacing / 4
     order: str = "serpentine"
+    strategy: str = PipelineConfig.strategy
+    views_overlap: float = PipelineConfig.views_overlap
+    views_grid: float = PipelineConfig.views_grid
 
     def __post_init__(self) -> None:
         if not self.spacing > 0:
@@ -63,6 +67,12 @@ class TargetParams:
             raise ValueError(f"coord_skip must be >= 0, got {self.coord_skip}")
         if self.order not in ORDERS:
             raise ValueError(f"order {self.order!r} is not one of {', '.join(ORDERS)}")
+        if self.strategy not in STRATEGIES:
+            raise ValueError(f"strategy {self.strategy!r} is not one of {', '.join(STRATEGIES)}")
+        if not 0.0 <= self.views_overlap < 1.0:
+            raise ValueError(f"views_overlap must be in [0, 1), got {self.views_overlap}")
+        if not self.views_grid > 0:
+            raise ValueError(f"views_grid must be positive, got {self.views_grid}")
 
     @classmethod
     def from_config(cls, pipeline: PipelineConfig, **overrides: Any) -> TargetParams:

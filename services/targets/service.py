@@ -8,18 +8,16 @@ import logging
 import threading
 import time
 
+import numpy as np
+
 from common import messages as m
 from common.admission import Admission
 from common.bus import Bus
 from common.config import Config
 from common.service import RequestLog, service_main
-from services.targets.generate import (
-    TargetError,
-    TargetParams,
-    Targets,
-    plan_targets,
-    stitch_targets,
-)
+from services.evaluation.score import CameraModel
+from services.targets.generate import TargetError, TargetParams, Targets, stitch_targets
+from services.targets.views import make_targets
 
 log = logging.getLogger("surfpath.targets")
 
@@ -30,6 +28,8 @@ class TargetsService:
     def __init__(self, bus: Bus, config: Config):
         self.bus, self.config = bus, config
         TargetParams.from_config(config.pipeline)  # a bad parameter fails at start-up
+        # the views strategy judges candidates by the shots' camera and criteria
+        self.camera = CameraModel.default(config.camera)
         self._sessions: dict[str, Targets] = {}  # session_id -> accumulated auto-mode path
         self._lock = threading.Lock()
         self._requests: RequestLog | None = None
@@ -52,7 +52,9 @@ class TargetsService:
         t0 = time.perf_counter()
         try:
             params = self._params(msg.parameters)
-            targets = plan_targets(msg.points, msg.normals, msg.profile_ids, params)
+            targets = make_targets(msg.points, msg.normals, msg.profile_ids, params,
+                                   self.camera, self.config.inspection, msg.viewpoint,
+                                   self.config.motion.free_roll, _surface(msg))
         except (TargetError, ValueError, TypeError) as exc:
             self._reject(msg, f"cannot make targets: {exc}")
             return
@@ -105,10 +107,18 @@ class TargetsService:
             return targets
 
 
+def _surface(msg: m.Profiles) -> tuple[np.ndarray, np.ndarray] | None:
+    """The object's voxels the profiles came from (None from a profiler before them)."""
+    if msg.surface_points is None or msg.surface_normals is None:
+        return None
+    return msg.surface_points, msg.surface_normals
+
+
 def _factory(bus: Bus, config: Config, _args: argparse.Namespace) -> TargetsService:
     return TargetsService(bus, config)
 
 
 def main(argv: list[str] | None = None) -> int:
     return service_main("targets", _factory, argv,
-                        description="profiles -> inspection targets (Algorithm 2)")
+                        description="profiles -> inspection targets (Algorithm 2, or the "
+                                    "covering views)")
