@@ -6,11 +6,14 @@
                   [--set k=v] [--json OUT.json]
     surfpath eval thesis-table [--runs 5] [--seed K] [--config FILE] [--set k=v]
                   [--json OUT.json]
+    surfpath eval strategies [--scenes NAME ...] [--runs N] [--seed K] [--config FILE]
+                  [--set k=v] [--json OUT.json]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -28,7 +31,7 @@ from services.evaluation.pipeline import EvaluationError, evaluate
 from services.evaluation.report import plot_scene
 from services.evaluation.thesis import format_table, run_table
 from services.profiler.profiles import ProfileError
-from services.targets.generate import TargetError
+from services.targets.generate import STRATEGIES, TargetError
 
 # What a bad scene, mode or an empty stage raises: reported in a line, exit code 2.
 USAGE_ERRORS = (SceneError, EvaluationError, ProfileError, PerceptionError, TargetError)
@@ -52,7 +55,8 @@ def _positive(text: str) -> int:
 def _print_summary(result: dict[str, Any]) -> None:
     n, s = result["normal_error_deg"], result["standoff_error_mm"]
     t = result["timings_ms"]
-    print(f"targets {result['targets']} (runs: {', '.join(map(str, result['runs']))}), "
+    print(f"strategy {result['strategy']}: targets {result['targets']} "
+          f"(runs: {', '.join(map(str, result['runs']))}), stops {result['stops']:.0f}, "
           f"reachable {result['reachable_fraction']:.3f}, coverage {result['coverage']:.3f} "
           f"of the start view, {result['object_coverage']:.3f} of the inspectable surface")
     print(f"normal error deg (reachable targets, reached poses): median {n['median']:.2f}, "
@@ -163,8 +167,63 @@ def all_main(argv: list[str]) -> int:
     return 0
 
 
+STRATEGY_HEAD = ("| scene | mode | strategy | views | stops | cycle s | object coverage | "
+                 "path m |\n|---|---|---|---|---|---|---|---|")
+
+
+def strategy_row(name: str, result: dict[str, Any]) -> str:
+    return (f"| {name} | {result['mode']} | {result['strategy']} | {result['targets']} | "
+            f"{result['stops']:.0f} | {result['cycle_time_s']:.1f} | "
+            f"{result['object_coverage']:.3f} | {result['path_length_m']:.2f} |")
+
+
+def ratio_row(name: str, profiles: dict[str, Any], views: dict[str, Any]) -> str:
+    """profiles / views: how many times fewer stops, shorter cycle and path; the coverage
+    difference in points of the share."""
+    def times(key: str) -> str:
+        return f"{profiles[key] / views[key]:.1f}x" if views[key] else "-"
+    return (f"| {name} | | profiles / views | {times('targets')} | {times('stops')} | "
+            f"{times('cycle_time_s')} | "
+            f"{views['object_coverage'] - profiles['object_coverage']:+.3f} | "
+            f"{times('path_length_m')} |")
+
+
+@command("surfpath eval strategies", USAGE_ERRORS)
+def strategies_main(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(
+        prog="surfpath eval strategies",
+        description="each scene (in its own profile mode) under both target strategies: "
+                    "views, stops, cycle time, inspected coverage and path length")
+    parser.add_argument("--scenes", nargs="+", metavar="SCENE",
+                        help="scene names or files (default: every shipped scene)")
+    args, config = _parse(parser, argv, "runs per scene and strategy", "write the figures as JSON")
+    t0 = time.perf_counter()
+    names = args.scenes or scene_names()
+    results: dict[str, Any] = {}
+    rows = []
+    for name in names:
+        scene = load_scene(name)
+        results[scene.name] = {}
+        for strategy in STRATEGIES:
+            print(f"[eval strategies] {scene.name}: {strategy}", flush=True)
+            chosen = dataclasses.replace(
+                config, pipeline=dataclasses.replace(config.pipeline, strategy=strategy))
+            summary, _ = evaluate(scene, chosen, scene.mode, None, args.runs, args.seed,
+                                  progress=lambda line: print(line, flush=True))
+            results[scene.name][strategy] = summary
+            rows.append(strategy_row(scene.name, summary))
+        rows.append(ratio_row(scene.name, *(results[scene.name][s] for s in STRATEGIES)))
+    print(STRATEGY_HEAD)
+    print("\n".join(rows))
+    print(f"evaluated {len(names)} scene(s) in {time.perf_counter() - t0:.1f} s")
+    _write_json(args.json, {"scenes": results, "runs": args.runs, "seed": args.seed})
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    if argv and argv[0] == "strategies":
+        return strategies_main(argv[1:])
     if argv and argv[0] == "thesis-table":
         return thesis_main(argv[1:])
     if argv and argv[0] == "all":

@@ -38,10 +38,11 @@ from services.motion.collision import CollisionChecker, obstacles_from_scene
 from services.motion.ik import IkSettings, IkSolver
 from services.motion.plan import plan_path
 from services.motion.trajectory import Limits
-from services.profiler.pipeline import process_cloud, profile
+from services.profiler.pipeline import object_surface, process_cloud, profile
 from services.profiler.profiles import parse_mode
 from services.sampler.pipeline import frame_cloud, merge_samples
-from services.targets.generate import TargetParams, plan_targets
+from services.targets.generate import TargetParams
+from services.targets.views import make_targets
 
 log = logging.getLogger(__name__)
 
@@ -62,6 +63,7 @@ class RunResult:
     object_points: int  # the selected object cluster(s), voxelised
     profile_points: int
     targets: int
+    stops: int  # reachable targets: where the arm stops for a shot
     reachable_fraction: float
     max_joint_jump_rad: float  # between any two neighbouring visited targets
     max_joint_jump_in_profile_rad: float  # between neighbours of one profile
@@ -173,7 +175,10 @@ class Evaluator:
         points = np.concatenate([p.points for p in profiles])
         normals = np.concatenate([p.normals for p in profiles])
         ids = np.concatenate([np.full(len(p.points), i, np.int32) for i, p in enumerate(profiles)])
-        targets = plan_targets(points, normals, ids, self.target_params)
+        targets = make_targets(points, normals, ids, self.target_params, self.score_camera,
+                               self.config.inspection, merged.viewpoint,
+                               self.config.motion.free_roll,
+                               object_surface(clusters, [], params))
         t3 = time.perf_counter()
         reached = np.zeros((0, 4, 4))
         unreachable: list[dict[str, Any]] = []
@@ -209,7 +214,8 @@ class Evaluator:
         timings["score"] = 1e3 * (time.perf_counter() - t4)
         return RunResult(
             run=run, seed=seed, cloud_points=len(merged.points), object_points=object_points,
-            profile_points=len(points), targets=len(targets), reachable_fraction=reachable,
+            profile_points=len(points), targets=len(targets), stops=len(reached),
+            reachable_fraction=reachable,
             max_joint_jump_rad=jump, max_joint_jump_in_profile_rad=jump_in_profile,
             cycle_time_s=cycle, path_length_m=targets.path_length_m
             if len(targets) > 1 else 0.0,
@@ -270,7 +276,9 @@ def summarise(scene: Scene, config: Config, mode: str, samples: int, seed: int,
     timings = {k: float(np.median([r.timings_ms[k] for r in results]))
                for k in (*STAGES, "score")}
     return {
+        "strategy": config.pipeline.strategy,
         "targets": results[-1].targets,
+        "stops": mean("stops"),
         "reachable_fraction": mean("reachable_fraction"),
         "normal_error_deg": stats(normal),
         "standoff_error_mm": stats(standoff),
