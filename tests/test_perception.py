@@ -244,6 +244,11 @@ def test_capture_to_profiles_over_the_bus_with_debug_stages(make_bus, router):
                                parameters={"spacing": 0.02}))
     first, second = seen.wait("profiles", 2)
     assert first.mode == "multi-x" and first.session_id == "s1" and first.iteration == 2
+    # the object's voxels the profiles came from travel with them (the views strategy's
+    # patches): the selected cluster's
+    on_object = np.isin(clusters.labels, clusters.selected)
+    assert np.allclose(first.surface_points, clusters.points[on_object])
+    assert np.allclose(first.surface_normals, clusters.normals[on_object])
     assert len(first.axes) == len(set(first.profile_ids.tolist())) >= 28
     assert second.axes == ["y"] and np.median(
         np.linalg.norm(np.diff(second.points, axis=0), axis=1)) == pytest.approx(0.02, rel=0.1)

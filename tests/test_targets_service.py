@@ -128,6 +128,21 @@ def test_with_strategy_views_the_service_publishes_the_covering_views(port, make
         assert np.array_equal(got[0].profile_ids, expected.profile_ids)
         assert got[0].parameters["candidates"] == expected.counts["candidates"]
         assert 0 < len(expected) < len(plan_targets(pts, normals, ids, params)) / 4
+
+        # the object's voxels sent with the profiles are what the views cover; a part
+        # 25 cm beside the profiles, which no candidate inspects, asks for no view
+        wide = _profiles("v2", pts, normals, ids)
+        shift = np.array([0.0, 0.25, 0.0])
+        wide.surface_points = np.vstack([pts, pts + shift])
+        wide.surface_normals = np.vstack([normals, normals])
+        pub.put(wide)
+        assert wait_until(lambda: len(got) == 2, 20), stop_service(proc)
+        surface = (wide.surface_points, wide.surface_normals)
+        covering = plan_views(pts, normals, ids, params, CameraModel.default(),
+                              InspectionConfig(), wide.viewpoint, surface=surface)
+        assert np.allclose(got[1].camera_poses, covering.camera_poses)
+        assert got[1].parameters["patches"] == 2 * len(pts)
+        assert got[1].parameters["coverable_patches"] == len(pts)
     finally:
         log = stop_service(proc)
     assert "Traceback" not in log, log
