@@ -11,12 +11,18 @@ import pytest
 from common.config import ConfigError, InspectionConfig, load_config
 from common.geometry import pose7_to_matrix
 from services.evaluation.score import CameraModel, SurfaceScorer
-from services.targets.generate import TargetParams, camera_transforms, plan_targets
+from services.targets.generate import (
+    TargetParams,
+    camera_transforms,
+    plan_targets,
+    stitch_targets,
+)
 from services.targets.views import (
     greedy_cover,
     grid_points,
     make_targets,
     plan_views,
+    stitch_views,
     tour_order,
     two_opt,
 )
@@ -144,3 +150,23 @@ def test_a_bad_strategy_or_overlap_is_refused_naming_it():
     assert TargetParams.from_config(config.pipeline).strategy == "views"
     with pytest.raises(ValueError, match="strategy"):
         dataclasses.replace(TargetParams(), strategy="fewest")
+
+
+def test_auto_mode_keeps_every_view_of_the_next_capture_and_tours_on_from_the_last_one():
+    pts, normals, ids = wave_profiles()
+    params = TargetParams(strategy="views")
+    first = plan_views(pts, normals, ids, params, CAMERA, CRITERIA, START)
+    moved = pts + np.array([0.3, 0.0, 0.0])
+    second = plan_views(moved, normals, ids, params, CAMERA, CRITERIA, START)
+    joined = stitch_views(first, second, 0.25)
+    assert len(joined) == len(first) + len(second)
+    assert np.array_equal(joined.camera_poses[:len(first)], first.camera_poses)
+    assert sorted(map(tuple, joined.camera_poses[len(first):])) == \
+        sorted(map(tuple, second.camera_poses))
+    # toured on from the last view: no longer than the new capture's own tour from its start
+    on = joined.take(np.arange(len(first) - 1, len(joined)))
+    assert on.path_length_m <= second.path_length_m + np.linalg.norm(
+        second.camera_poses[0, :3] - first.camera_poses[-1, :3]) + 1e-9
+    assert len(np.unique(joined.profile_ids)) == len(joined)
+    # the profiles' stitching would have dropped the views on one side of the start
+    assert len(stitch_targets(first, second)) < len(joined)

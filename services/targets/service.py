@@ -17,7 +17,7 @@ from common.config import Config
 from common.service import RequestLog, service_main
 from services.evaluation.score import CameraModel
 from services.targets.generate import TargetError, TargetParams, Targets, stitch_targets
-from services.targets.views import make_targets
+from services.targets.views import make_targets, stitch_views
 
 log = logging.getLogger("surfpath.targets")
 
@@ -63,7 +63,7 @@ class TargetsService:
             return
         t1 = time.perf_counter()
         counts = targets.counts
-        targets = self._accumulate(msg, targets)
+        targets = self._accumulate(msg, targets, params)
         t2 = time.perf_counter()
         out = m.InspectionTargets(
             request_id=msg.request_id, camera_poses=targets.camera_poses,
@@ -89,7 +89,7 @@ class TargetsService:
         return TargetParams.from_config(self.config.pipeline,
                                         **{k: v for k, v in overrides.items() if k in known})
 
-    def _accumulate(self, msg: m.Profiles, targets: Targets) -> Targets:
+    def _accumulate(self, msg: m.Profiles, targets: Targets, params: TargetParams) -> Targets:
         """Auto mode: iteration 0 starts a session's path, later ones are stitched onto it."""
         if not msg.session_id:
             return targets
@@ -99,7 +99,8 @@ class TargetsService:
                 log.warning("session %s iteration %d without an earlier one: path starts here",
                             msg.session_id, msg.iteration)
             if msg.iteration > 0 and previous is not None:
-                targets = stitch_targets(previous, targets)
+                targets = (stitch_views(previous, targets, params.z_offset)
+                           if params.strategy == "views" else stitch_targets(previous, targets))
             self._sessions.pop(msg.session_id, None)
             self._sessions[msg.session_id] = targets
             while len(self._sessions) > MAX_SESSIONS:

@@ -37,7 +37,7 @@ import numpy as np
 from scipy.spatial.distance import cdist
 
 from common.config import InspectionConfig
-from common.geometry import matrix_to_pose7
+from common.geometry import matrix_to_pose7, pose7_to_matrix
 from services.evaluation.score import CameraModel, in_image, within_limits
 from services.profiler.stages import line_of_sight
 from services.targets import filters
@@ -189,6 +189,19 @@ def plan_views(points: np.ndarray, normals: np.ndarray, profile_ids: np.ndarray,
               "coverable_patches": int(sees.any(axis=0).sum()), "targets": len(order)}
     return Targets(matrix_to_pose7(T[order]), matrix_to_pose7(tcp_from_camera(T[order])),
                    at[order], aim[order], np.arange(len(order), dtype=np.int32), counts)
+
+
+def stitch_views(previous: Targets, new: Targets, turn_length: float) -> Targets:
+    """Auto mode: a new capture's views appended, toured on from where the previous path
+    ended. All of them: unlike a profile's targets (`stitch_targets`), a tour has no side
+    that lies on the part already covered."""
+    if len(previous) == 0:
+        return new
+    T = pose7_to_matrix(new.camera_poses)
+    new = new.take(tour_order(T[:, :3, 3], T[:, :3, 2], previous.camera_poses[-1, :3],
+                              turn_length))
+    new.profile_ids = (np.arange(len(new)) + int(previous.profile_ids.max()) + 1).astype(np.int32)
+    return previous.concat(new)
 
 
 def make_targets(points: np.ndarray, normals: np.ndarray, profile_ids: np.ndarray,
