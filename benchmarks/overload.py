@@ -68,8 +68,11 @@ def flood(config: Config, captures: int, profiles: int, answer_timeout: float) -
                 if len(answered) == len(ids):
                     done.set()
 
-    bus.subscribe(bus.keys.error, m.ErrorReport,
-                  lambda e: note(e.request_id, e.refused or "error"))
+    def on_error(e: m.ErrorReport) -> None:
+        for request_id in e.answers:
+            note(request_id, e.refused or "error")
+
+    bus.subscribe(bus.keys.error, m.ErrorReport, on_error)
     bus.subscribe(bus.keys.cloud, m.PointCloud, lambda c: note(c.request_id, "served"))
     capture = bus.publisher(bus.keys.capture, m.CaptureRequest)
     request = bus.publisher(bus.keys.profile_request, m.ProfileRequest)

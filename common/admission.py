@@ -19,7 +19,11 @@ and why (`ErrorReport.refused`; a query's error reply as well):
 
 A refused request was not acted on, so sending it again is always safe. Refusals are
 counted per reason (`Admission.counts`) and summed up in a log line at most every
-`REPORT_S` while they happen.
+`REPORT_S` while they happen. A sender's first refusal for a reason is answered at once
+by a report of its own; more of its requests refused for that reason within `BURST_S` of
+it are answered together, by one report naming them all (`ErrorReport.request_ids`), so a
+flood of 20 000 requests does not make every subscriber of the error key (the session,
+the recorder, the viewer) handle 20 000 reports while an inspection runs.
 """
 
 from __future__ import annotations
@@ -42,6 +46,8 @@ log = logging.getLogger(__name__)
 
 REFUSED_MARK = "refused "  # how a query's error reply says it was refused
 REPORT_S = 5.0
+BURST_S = 0.05  # a sender's refusals for one reason within this go out as one report
+BURST_MOST = 1000  # request ids in one report (a few tens of kB)
 ANONYMOUS = "anonymous"
 # Headroom for the fields of a message that are not per-point arrays (maps, strings).
 SMALL_BYTES = 256 * 1024
@@ -180,6 +186,11 @@ class Admission:
         self._endpoint: Any = None
         self._reported_at = 0.0
         self._reported: collections.Counter[str] = collections.Counter()
+        # per (sender, why): when its last refusal was answered alone, and the ids
+        # refused since, waiting for one report
+        self._answered_alone: collections.OrderedDict[tuple[str, str], float] = (
+            collections.OrderedDict())
+        self._bursts: dict[tuple[str, str], tuple[list[str], str]] = {}
         self._thread = threading.Thread(target=self._serve, name=f"admit:{key}", daemon=True)
         self._thread.start()
 
@@ -219,17 +230,58 @@ class Admission:
                 self._waiting.push(received.sender, _Waiting(request, identity, received, query))
                 self._cond.notify()
                 return
-        self.refuse(request_id_of(request), why, reason, query)
+        self.refuse(request_id_of(request), why, reason, query, received.sender)
 
-    def refuse(self, request_id: str, why: str, reason: str, query: Any = None) -> None:
-        """Answer a request that is not served, and count it."""
+    def refuse(self, request_id: str, why: str, reason: str, query: Any = None,
+               sender: str = "") -> None:
+        """Answer a request that is not served, and count it: a query by its error reply,
+        else by an error report (of its own, or of the `sender`'s burst)."""
         if query is not None:
             from common.bus import refuse
             refuse(self._bus, query, self.key, request_id, why, reason)
-        else:
+        elif not sender or not self._into_burst(sender, why, request_id, reason):
             self._bus.report_error(self.key, f"refused ({why}): {reason}", request_id,
                                    refused=why)
         self.count(why)
+
+    def _into_burst(self, sender: str, why: str, request_id: str, reason: str) -> bool:
+        """False: answer the request alone now; True: it joined (or began) its sender's
+        burst, answered when the burst ends."""
+        what = (sender, why)
+        full = None
+        with self._cond:
+            burst = self._bursts.get(what)
+            if burst is not None:
+                burst[0].append(request_id)
+                if len(burst[0]) >= BURST_MOST:
+                    full = self._bursts.pop(what)
+            elif time.monotonic() - self._answered_alone.get(what, -BURST_S) >= BURST_S:
+                self._answered_alone[what] = time.monotonic()
+                self._answered_alone.move_to_end(what)
+                while len(self._answered_alone) > FairQueue.KEEP_SENDERS:
+                    self._answered_alone.popitem(last=False)
+                return False
+            else:
+                self._bursts[what] = ([request_id], reason)
+                timer = threading.Timer(BURST_S, self._end_burst, (what,))
+                timer.daemon = True
+                timer.start()
+        if full is not None:
+            self._report_burst(what, *full)
+        return True
+
+    def _end_burst(self, what: tuple[str, str]) -> None:
+        with self._cond:
+            burst = self._bursts.pop(what, None)
+            self._answered_alone[what] = time.monotonic()
+        if burst is not None:
+            self._report_burst(what, *burst)
+
+    def _report_burst(self, what: tuple[str, str], ids: list[str], reason: str) -> None:
+        sender, why = what
+        self._bus.report_error(
+            self.key, f"refused ({why}): {reason}; {len(ids)} requests of {sender} refused "
+            f"alike within {BURST_S * 1e3:.0f} ms", ids[0], refused=why, also=ids[1:])
 
     def count(self, why: str) -> None:
         with self._cond:
@@ -261,7 +313,8 @@ class Admission:
                 late = time.monotonic() - self.deadline_of(item)
                 if late > 0:
                     self.refuse(item.request.request_id, "expired",
-                                f"its deadline passed {late:.1f} s before its turn", item.query)
+                                f"its deadline passed {late:.1f} s before its turn", item.query,
+                                item.received.sender)
                 else:
                     self._run(item)
             finally:
@@ -279,6 +332,8 @@ class Admission:
     def undeclare(self) -> None:
         if self._endpoint is not None:
             self._endpoint.undeclare()
+        for what in list(self._bursts):
+            self._end_burst(what)
         with self._cond:
             self._closed = True
             self._cond.notify_all()

@@ -403,15 +403,17 @@ class Bus:
         return out
 
     def report_error(self, key: str, reason: str, request_id: str = "",
-                     refused: str = "") -> None:
-        """Publish an ErrorReport; a refusal (`refused`: why) is counted and logged by
-        admission in summary lines, not one log line each."""
+                     refused: str = "", also: list[str] | None = None) -> None:
+        """Publish an ErrorReport (for `request_id` and the requests `also` names); a
+        refusal (`refused`: why) is counted and logged by admission in summary lines,
+        not one log line each."""
         self.errors_reported += 1
         if not refused:
             log.warning("%s: %s", key, reason)
         try:
             self._error_pub.put(m.ErrorReport(service=self.service, key=key, reason=reason,
-                                              request_id=request_id, refused=refused))
+                                              request_id=request_id, refused=refused,
+                                              request_ids=list(also or ())))
         except Exception:  # the report is also in the log; never let it take the service down
             log.exception("could not publish error report")
 

@@ -704,7 +704,7 @@ class ErrorReport(Message):
     """A service could not use a message or a request: who, on which key, and why."""
 
     TYPE = "ErrorReport"
-    VERSION = 2  # 2: refused
+    VERSION = 3  # 2: refused; 3: request_ids
     OLDEST_VERSION = 1
     REFUSALS: ClassVar[tuple[str, ...]] = ("busy", "duplicate", "expired", "too_large")
     stamp: float = field(default_factory=now)
@@ -713,6 +713,14 @@ class ErrorReport(Message):
     reason: str
     request_id: str = ""
     refused: str = ""  # a request not served (not acted on), and why: one of REFUSALS
+    # further requests of the same sender this report answers alike: a burst of refusals
+    # goes out as one report, not one per request
+    request_ids: list[str] = field(default_factory=list)
+
+    @property
+    def answers(self) -> list[str]:
+        """Every request id this report answers."""
+        return [self.request_id, *self.request_ids] if self.request_id else []
 
     def validate(self) -> None:
         if self.refused and self.refused not in self.REFUSALS:

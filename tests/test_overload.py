@@ -58,7 +58,7 @@ class Answers:
         self.by_id: dict[str, list[str]] = defaultdict(list)
         self._lock = threading.Lock()
         bus.subscribe(bus.keys.error, m.ErrorReport,
-                      lambda e: self.note(e.request_id, e.refused or "error"))
+                      lambda e: [self.note(rid, e.refused or "error") for rid in e.answers])
         for key, cls in ((bus.keys.cloud, m.PointCloud), (bus.keys.profiles, m.Profiles),
                          (bus.keys.targets, m.InspectionTargets),
                          (bus.keys.motion_result, m.MotionResult)):
@@ -121,7 +121,7 @@ def test_a_flood_on_every_command_key_leaves_an_inspection_to_complete_and_is_an
         capture.put(m.CaptureRequest(request_id="probe-big", samples=2,
                                      session_id="x" * 300_000))
         sent: list[str] = ["probe-first", "probe-late", "probe-big"]
-        assert wait_until(lambda: len(answers.of("probe-late")) == 2, 10)
+        assert wait_until(lambda: len(answers.of("probe-late")) == 2, 10), answers.by_id
 
         result: dict[str, object] = {}
         started = threading.Event()
@@ -250,3 +250,36 @@ def test_requests_of_version_1_still_decode_and_deadlines_are_checked():
         m.MotionCommand(request_id="r", command="stop", deadline_s=-1.0)
     with pytest.raises(m.MessageError, match="refused"):
         m.ErrorReport(service="s", key="k", reason="r", refused="tired")
+
+
+def test_a_senders_burst_of_refusals_is_answered_by_few_reports_naming_every_request(
+        make_bus, router):
+    from common import admission
+
+    service = make_bus("service")
+    in_hand, release = threading.Event(), threading.Event()
+    service.commands(service.keys.capture, m.CaptureRequest,
+                     lambda request: (in_hand.set(), release.wait(10)), per_sender=1)
+    client = make_bus("client")
+    reports: list[m.ErrorReport] = []
+    client.subscribe(client.keys.error, m.ErrorReport, reports.append)
+    capture = client.publisher(client.keys.capture, m.CaptureRequest)
+    time.sleep(0.3)
+    try:
+        # the first is in hand, the second waits: the sender's share is full
+        ids = [f"r{i}" for i in range(400)]
+        capture.put(m.CaptureRequest(request_id=ids[0], samples=1))
+        assert in_hand.wait(5)
+        for rid in ids[1:]:
+            capture.put(m.CaptureRequest(request_id=rid, samples=1))
+        busy = set(ids[2:])
+        answered = lambda: {rid for e in list(reports) for rid in e.answers}  # noqa: E731
+        assert wait_until(lambda: answered() >= busy, 5), sorted(busy - answered())[:10]
+        assert {e.refused for e in reports} == {"busy"}
+        assert not answered() & {"r0", "r1"}
+        # the first refusal alone, at once; the rest in few reports
+        assert reports[0].answers == ["r2"]
+        assert len(reports) <= 1 + len(busy) // 20, len(reports)
+        assert max(len(e.answers) for e in reports) <= admission.BURST_MOST
+    finally:
+        release.set()

@@ -104,7 +104,8 @@ class ProfilerService:
 
     def _on_capture_error(self, report: ErrorReport) -> None:
         if report.key == self.keys.capture and report.refused != "duplicate":
-            self._arrived(report.request_id)  # the capture failed or was refused
+            for request_id in report.answers:  # the capture failed or was refused
+                self._arrived(request_id)
 
     def _arrived(self, request_id: str) -> None:
         """Its clusters are known now, or will never be: answer who waits for them."""

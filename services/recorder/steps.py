@@ -132,6 +132,10 @@ def read_steps(path: str | Path, keys: Keys = Keys()) -> RecordedSession:
         if isinstance(item, m.SessionCommand):
             scene = str(item.args["scene"]) if item.args.get("scene") else scene
             continue
+        if isinstance(item, m.ErrorReport):  # one report may answer several requests
+            for rid in item.answers:
+                found.setdefault(rid, _ByRequest()).errors.append(item)
+            continue
         entry = found.setdefault(item.request_id, _ByRequest())
         if isinstance(item, m.MotionPlan):
             entry.plans.append((item, joints))

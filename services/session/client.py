@@ -96,7 +96,7 @@ def run_session(bus: Bus, command: str, args: dict[str, Any], timeout: float,
                 cond.notify_all()
 
     def on_error(msg: m.ErrorReport) -> None:
-        if msg.request_id == request_id and msg.key == bus.keys.session_command:
+        if request_id in msg.answers and msg.key == bus.keys.session_command:
             with cond:
                 errors.append(msg)
                 cond.notify_all()

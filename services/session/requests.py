@@ -128,9 +128,10 @@ class Inbox:
         return self.keep_all or any(request_id.startswith(s) for s in self._expected)
 
     def _put_error(self, msg: m.ErrorReport) -> None:
-        if msg.request_id and self._wanted_id(msg.request_id):
+        wanted = [rid for rid in msg.answers if self._wanted_id(rid)]
+        if wanted:
             with self._cond:
-                self._errors[msg.request_id] = msg
+                self._errors.update(dict.fromkeys(wanted, msg))
                 _trim(self._errors)
                 self._cond.notify_all()
 
