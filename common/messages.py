@@ -553,6 +553,8 @@ class Profiles(Message):
     """Ordered surface profiles of the object: points, normals, and profile id per point."""
 
     TYPE = "Profiles"
+    VERSION = 2  # 2: surface_points, surface_normals
+    OLDEST_VERSION = 1
     stamp: float = field(default_factory=now)
     request_id: str
     mode: str
@@ -562,6 +564,9 @@ class Profiles(Message):
     normals: np.ndarray = array("float64", None, 3)
     profile_ids: np.ndarray = array("int32", None)
     viewpoint: np.ndarray = array("float64", 3)
+    # the object's voxels the profiles were cut from, for the views strategy's cover
+    surface_points: np.ndarray | None = array("float64", None, 3, optional=True)
+    surface_normals: np.ndarray | None = array("float64", None, 3, optional=True)
     session_id: str = ""
     iteration: int = 0
     parameters: Params = field(default_factory=dict)  # the request's overrides, passed on
@@ -572,6 +577,10 @@ class Profiles(Message):
             raise self.error("profile_ids", "points, normals and profile_ids differ in length")
         if len(self.axes) != len(self.slice_indices):
             raise self.error("axes", "axes and slice_indices differ in length")
+        if (self.surface_points is None) != (self.surface_normals is None) or (
+                self.surface_points is not None and self.surface_normals is not None
+                and len(self.surface_points) != len(self.surface_normals)):
+            raise self.error("surface_normals", "surface points and normals differ")
 
 
 @dataclass(kw_only=True)
@@ -695,7 +704,7 @@ class ErrorReport(Message):
     """A service could not use a message or a request: who, on which key, and why."""
 
     TYPE = "ErrorReport"
-    VERSION = 2  # 2: refused
+    VERSION = 3  # 2: refused; 3: request_ids
     OLDEST_VERSION = 1
     REFUSALS: ClassVar[tuple[str, ...]] = ("busy", "duplicate", "expired", "too_large")
     stamp: float = field(default_factory=now)
@@ -704,6 +713,14 @@ class ErrorReport(Message):
     reason: str
     request_id: str = ""
     refused: str = ""  # a request not served (not acted on), and why: one of REFUSALS
+    # further requests of the same sender this report answers alike: a burst of refusals
+    # goes out as one report, not one per request
+    request_ids: list[str] = field(default_factory=list)
+
+    @property
+    def answers(self) -> list[str]:
+        """Every request id this report answers."""
+        return [self.request_id, *self.request_ids] if self.request_id else []
 
     def validate(self) -> None:
         if self.refused and self.refused not in self.REFUSALS:

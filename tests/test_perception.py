@@ -244,12 +244,42 @@ def test_capture_to_profiles_over_the_bus_with_debug_stages(make_bus, router):
                                parameters={"spacing": 0.02}))
     first, second = seen.wait("profiles", 2)
     assert first.mode == "multi-x" and first.session_id == "s1" and first.iteration == 2
+    # the object's voxels the profiles came from travel with them (the views strategy's
+    # patches): the selected cluster's
+    on_object = np.isin(clusters.labels, clusters.selected)
+    assert np.allclose(first.surface_points, clusters.points[on_object])
+    assert np.allclose(first.surface_normals, clusters.normals[on_object])
     assert len(first.axes) == len(set(first.profile_ids.tolist())) >= 28
     assert second.axes == ["y"] and np.median(
         np.linalg.norm(np.diff(second.points, axis=0), axis=1)) == pytest.approx(0.02, rel=0.1)
     stages = {c.label for c in debug}
     assert {"cropped_0", "voxel_downsample", "line_of_sight", "normals", "clusters",
             "object", "profiles"} <= stages
+    assert not seen.items["error"]
+
+
+def test_without_a_camera_query_the_capture_takes_the_next_frames_on_the_stream(
+        make_bus, router):
+    """A replay feeds the camera stream only: the sampler's query finds no camera and the
+    capture takes the frames published after it began, and only those it needs."""
+    config = load_config(overrides=_bus_overrides(router), env={})
+    frames = list(rendered("default", 5))
+    sampler, _ = start_services(make_bus, config)
+    player = make_bus("replay", config)
+    seen = Collector(player)
+    stream = player.publisher(player.keys.camera_frame("d435"), RgbdFrame, stream=False)
+    capture = player.publisher(player.keys.capture, CaptureRequest)
+    time.sleep(0.3)
+    stream.put(frames[0])  # before the capture: not one of its frames
+    time.sleep(0.2)
+    capture.put(CaptureRequest(request_id="c1", samples=3))
+    time.sleep(0.5)  # the query has found no camera by now
+    for frame in frames[1:]:
+        stream.put(frame)
+        time.sleep(0.05)
+    cloud = seen.wait("cloud")[0]
+    assert np.array_equal(cloud.points, sample(frames[1:4], config.pipeline).points)
+    assert not sampler._stream and sampler._wanted is None  # nothing held after it
     assert not seen.items["error"]
 
 

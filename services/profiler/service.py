@@ -29,8 +29,8 @@ from common.messages import (
     Profiles,
 )
 from common.pipeline import PerceptionError
-from common.service import service_main
-from services.profiler.pipeline import ClusterResult, process_cloud, profile
+from common.service import release_freed_memory, service_main
+from services.profiler.pipeline import ClusterResult, object_surface, process_cloud, profile
 from services.profiler.profiles import ProfileError, parse_mode
 
 log = logging.getLogger("profiler")
@@ -104,7 +104,8 @@ class ProfilerService:
 
     def _on_capture_error(self, report: ErrorReport) -> None:
         if report.key == self.keys.capture and report.refused != "duplicate":
-            self._arrived(report.request_id)  # the capture failed or was refused
+            for request_id in report.answers:  # the capture failed or was refused
+                self._arrived(request_id)
 
     def _arrived(self, request_id: str) -> None:
         """Its clusters are known now, or will never be: answer who waits for them."""
@@ -151,6 +152,7 @@ class ProfilerService:
             self._store(entry)
         finally:
             self._arrived(cloud.request_id)
+            release_freed_memory()
 
     def cluster(self, cloud: PointCloud, params: PipelineConfig) -> Entry:
         t0 = time.perf_counter()
@@ -230,6 +232,7 @@ class ProfilerService:
             self._store(entry)
         hook = self._hook(entry.cloud) if params.debug else None
         found, timings = profile(entry.result, request.mode, request.cluster_ids, params, hook)
+        surface, surface_normals = object_surface(entry.result, request.cluster_ids, params)
         points = np.concatenate([p.points for p in found])
         normals = np.concatenate([p.normals for p in found])
         ids = np.concatenate([np.full(len(p.points), i, np.int32) for i, p in enumerate(found)])
@@ -239,7 +242,9 @@ class ProfilerService:
         return Profiles(request_id=request.request_id, mode=request.mode,
                         axes=[p.axis for p in found], slice_indices=[p.slice_index for p in found],
                         points=points, normals=normals, profile_ids=ids,
-                        viewpoint=entry.result.viewpoint, session_id=request.session_id,
+                        viewpoint=entry.result.viewpoint, surface_points=surface.astype(float),
+                        surface_normals=surface_normals.astype(float),
+                        session_id=request.session_id,
                         iteration=request.iteration, parameters=request.parameters,
                         timings_ms={k: round(v, 3) for k, v in timings.items()})
 

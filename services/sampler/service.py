@@ -18,13 +18,12 @@ from common.bus import Bus, BusError
 from common.config import Config
 from common.messages import CaptureRequest, MessageError, PointCloud, RgbdFrame
 from common.pipeline import PerceptionError, Timings
-from common.service import RequestLog, service_main
+from common.service import RequestLog, release_freed_memory, service_main
 from services.sampler.pipeline import frame_cloud, merge_samples
-from services.sampler.stages import FrameCloud
+from services.sampler.stages import FrameCloud, same_pose
 
 log = logging.getLogger("sampler")
 
-STREAM_BUFFER = 128  # raw frames kept while a capture waits on the stream
 CLOUDS_KEPT = 4  # merged clouds kept to send again (a few MB each)
 
 
@@ -38,7 +37,10 @@ class SamplerService:
         self._cond = threading.Condition()
         self._waiting = 0
         self._received = 0  # frames seen on the stream while some capture waited
-        self._stream: collections.deque = collections.deque(maxlen=STREAM_BUFFER)
+        # Frames of the stream kept while a capture may still fall back to it: at most the
+        # capture's own (key, count) from its start, none once the camera's query answers.
+        self._stream: collections.deque = collections.deque()
+        self._wanted: tuple[str, int] | None = None
         self.captures = 0
         # A capture asked for again (its cloud lost) gets the same cloud, not new frames.
         self._captures = RequestLog("sampler", bus.publisher(self.keys.cloud, PointCloud).put,
@@ -53,7 +55,8 @@ class SamplerService:
 
     def start(self) -> None:
         self.bus.subscribe_raw(self.keys.camera_frame("*"), self._on_frame, stream=True,
-                               queue_size=STREAM_BUFFER)
+                               queue_size=self.config.admission.max_samples,
+                               accept=lambda _: self._wanted is not None)
         self.admission = self.bus.commands(
             self.keys.capture, CaptureRequest, self._on_capture,
             per_sender=self.config.admission.captures_per_sender)
@@ -68,10 +71,12 @@ class SamplerService:
     def _on_frame(self, item: tuple[str, bytes, object]) -> None:
         key, payload, _ = item
         with self._cond:
-            if self._waiting:
-                self._stream.append((self._received, key, payload))
-                self._received += 1
-                self._cond.notify_all()
+            if self._wanted is None or self._wanted[0] != key:
+                return
+            self._stream.append((self._received, key, payload))
+            self._received += 1
+            self._wanted = (key, self._wanted[1] - 1) if self._wanted[1] > 1 else None
+            self._cond.notify_all()
 
     def acquire(self, request: CaptureRequest) -> Iterator[tuple[RgbdFrame, str]]:
         """`samples` consecutive frames as they arrive: from the camera's query, else (no
@@ -79,10 +84,15 @@ class SamplerService:
         with self._cond:
             self._waiting += 1
             first = self._received
+            self._wanted = (self.keys.camera_frame(request.camera_id), request.samples)
         try:
             got = 0
             try:
                 for frame in self._query(request):
+                    if not got:  # the camera answers: no fallback to the stream
+                        with self._cond:
+                            self._wanted = None
+                            self._stream.clear()
                     got += 1
                     yield frame, "query"
                     if got == request.samples:
@@ -101,6 +111,7 @@ class SamplerService:
             with self._cond:
                 self._waiting -= 1
                 if not self._waiting:
+                    self._wanted = None
                     self._stream.clear()
 
     def _query(self, request: CaptureRequest) -> Iterator[RgbdFrame]:
@@ -153,6 +164,12 @@ class SamplerService:
     # -- captures
 
     def _on_capture(self, request: CaptureRequest) -> None:
+        try:
+            self._capture(request)
+        finally:
+            release_freed_memory()  # the frames and their clouds are gone now
+
+    def _capture(self, request: CaptureRequest) -> None:
         most = self.config.admission.max_samples
         if request.samples > most:
             self.admission.refuse(request.request_id, "too_large", f"{request.samples} samples "
@@ -173,7 +190,11 @@ class SamplerService:
                 used = dataclasses.replace(frame, request_id=request.request_id)
                 sent.append(self._frame_sender.submit(self._used_frames.put, used))
                 frames.append(frame)
-                clouds.append(frame_cloud(frame, params, timings))
+                points = frame_cloud(frame, params, timings)
+                if not params.debug and same_pose([frames[0].T_world_camera,
+                                                   frame.T_world_camera]):
+                    points = points.counted_only()
+                clouds.append(points)
             if not frames:
                 raise PerceptionError("no frames")
             cloud = self.merged(request, frames, clouds, timings)

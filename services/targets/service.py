@@ -8,18 +8,16 @@ import logging
 import threading
 import time
 
+import numpy as np
+
 from common import messages as m
 from common.admission import Admission
 from common.bus import Bus
 from common.config import Config
 from common.service import RequestLog, service_main
-from services.targets.generate import (
-    TargetError,
-    TargetParams,
-    Targets,
-    plan_targets,
-    stitch_targets,
-)
+from services.evaluation.score import CameraModel
+from services.targets.generate import TargetError, TargetParams, Targets, stitch_targets
+from services.targets.views import make_targets, stitch_views
 
 log = logging.getLogger("surfpath.targets")
 
@@ -30,6 +28,8 @@ class TargetsService:
     def __init__(self, bus: Bus, config: Config):
         self.bus, self.config = bus, config
         TargetParams.from_config(config.pipeline)  # a bad parameter fails at start-up
+        # the views strategy judges candidates by the shots' camera and criteria
+        self.camera = CameraModel.default(config.camera)
         self._sessions: dict[str, Targets] = {}  # session_id -> accumulated auto-mode path
         self._lock = threading.Lock()
         self._requests: RequestLog | None = None
@@ -52,7 +52,9 @@ class TargetsService:
         t0 = time.perf_counter()
         try:
             params = self._params(msg.parameters)
-            targets = plan_targets(msg.points, msg.normals, msg.profile_ids, params)
+            targets = make_targets(msg.points, msg.normals, msg.profile_ids, params,
+                                   self.camera, self.config.inspection, msg.viewpoint,
+                                   self.config.motion.free_roll, _surface(msg))
         except (TargetError, ValueError, TypeError) as exc:
             self._reject(msg, f"cannot make targets: {exc}")
             return
@@ -61,7 +63,7 @@ class TargetsService:
             return
         t1 = time.perf_counter()
         counts = targets.counts
-        targets = self._accumulate(msg, targets)
+        targets = self._accumulate(msg, targets, params)
         t2 = time.perf_counter()
         out = m.InspectionTargets(
             request_id=msg.request_id, camera_poses=targets.camera_poses,
@@ -87,7 +89,7 @@ class TargetsService:
         return TargetParams.from_config(self.config.pipeline,
                                         **{k: v for k, v in overrides.items() if k in known})
 
-    def _accumulate(self, msg: m.Profiles, targets: Targets) -> Targets:
+    def _accumulate(self, msg: m.Profiles, targets: Targets, params: TargetParams) -> Targets:
         """Auto mode: iteration 0 starts a session's path, later ones are stitched onto it."""
         if not msg.session_id:
             return targets
@@ -97,12 +99,20 @@ class TargetsService:
                 log.warning("session %s iteration %d without an earlier one: path starts here",
                             msg.session_id, msg.iteration)
             if msg.iteration > 0 and previous is not None:
-                targets = stitch_targets(previous, targets)
+                targets = (stitch_views(previous, targets, params.z_offset)
+                           if params.strategy == "views" else stitch_targets(previous, targets))
             self._sessions.pop(msg.session_id, None)
             self._sessions[msg.session_id] = targets
             while len(self._sessions) > MAX_SESSIONS:
                 self._sessions.pop(next(iter(self._sessions)))
             return targets
+
+
+def _surface(msg: m.Profiles) -> tuple[np.ndarray, np.ndarray] | None:
+    """The object's voxels the profiles came from (None from a profiler before them)."""
+    if msg.surface_points is None or msg.surface_normals is None:
+        return None
+    return msg.surface_points, msg.surface_normals
 
 
 def _factory(bus: Bus, config: Config, _args: argparse.Namespace) -> TargetsService:
@@ -111,4 +121,5 @@ def _factory(bus: Bus, config: Config, _args: argparse.Namespace) -> TargetsServ
 
 def main(argv: list[str] | None = None) -> int:
     return service_main("targets", _factory, argv,
-                        description="profiles -> inspection targets (Algorithm 2)")
+                        description="profiles -> inspection targets (Algorithm 2, or the "
+                                    "covering views)")
