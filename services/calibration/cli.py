@@ -16,11 +16,10 @@ Two ways to take the views:
   simulated camera renders the scene's board (a textured plane), from `camera.sim_mount`
   when set (a camera whose real mount differs from the configured one), else from the
   configured mount;
-- through the services, on whatever arm and camera they drive (tested on the simulated
-  ones): `--write-path FILE`
-  saves the views as a path, `surfpath inspect --replay FILE` executes it and takes a
-  shot at every view (docs/shots.md), and `--shots DIR` calibrates from the inspection
-  folder's images and settled joints.
+- through the services, on whatever arm and camera they drive (tried on the simulated
+  ones only): `--write-path FILE` saves the views as a path, `surfpath inspect --replay
+  FILE` executes it and takes a shot at every view (docs/shots.md), and `--shots DIR`
+  calibrates from the inspection folder's images, intrinsics and settled joints.
 The board's geometry is the scene's (`--scene`). Reading an MCAP recording is not done.
 """
 
