@@ -293,6 +293,16 @@ class ShotsConfig:
                                      "joints' forward kinematics was taken before they settled")
     directory: str = param("recordings/inspections",
                            doc="inspection folders, one per session: <name>/shots/")
+    execution: str = param("stops", choices=("stops", "sweep"),
+                           doc="stops: the arm stops and settles at every target for its "
+                           "shot; sweep: each profile is one continuous motion through its "
+                           "targets, the shot the camera frame nearest each target's passing "
+                           "(motion.backend sim only)")
+    max_blur_px: float = param(1.0, lo=0.05, hi=100.0,
+                               doc="sweep: the camera moves slowly enough that the image "
+                               "smears at most this much during one exposure (px)")
+    exposure_ms: float = param(5.0, lo=0.01, hi=1000.0,
+                               doc="sweep: the exposure the blur is judged at (ms)")
 
 
 @dataclass
@@ -371,6 +381,11 @@ class Config:
         if self.pipeline.samples > self.admission.max_samples:
             raise ConfigError(f"pipeline.samples: {self.pipeline.samples} is above "
                               f"admission.max_samples ({self.admission.max_samples})")
+        if self.shots.execution == "sweep" and self.motion.backend != "sim":
+            # franky follows its own rest-to-rest moves; a sweep is timed by the motion
+            # service and played by the simulated arm only
+            raise ConfigError(f"shots.execution: sweep needs motion.backend sim, not "
+                              f"{self.motion.backend!r}")
 
 
 def load_config(path: str | Path | None = None, overrides: list[str] | None = None,

@@ -652,7 +652,7 @@ class MotionCommand(Message):
     recover it from an error (a reflex: the only way back, never automatic)."""
 
     TYPE = "MotionCommand"
-    VERSION = 4  # 2: the recover command, 3: deadline_s, 4: target
+    VERSION = 5  # 2: the recover command, 3: deadline_s, 4: target, 5: sweep_from
     OLDEST_VERSION = 1
     COMMANDS: ClassVar[tuple[str, ...]] = ("execute", "move_to", "stop", "pause", "resume",
                                            "recover")
@@ -665,6 +665,9 @@ class MotionCommand(Message):
     # execute: only the plan's move to this target (through the via poses before it, from
     # wherever the arm is), so that the session can take a shot there; -1: the whole plan
     target: int = -1
+    # execute with `target` (shots.execution sweep): the plan's targets from this one (where
+    # the arm rests) up to `target` as one continuous motion; -1: none
+    sweep_from: int = -1
 
     def validate(self) -> None:
         if self.command not in self.COMMANDS:
@@ -672,6 +675,8 @@ class MotionCommand(Message):
                              f"{self.command!r} is not one of {', '.join(self.COMMANDS)}")
         if self.target < -1:
             raise self.error("target", "must be a target index, or -1 for the whole plan")
+        if self.sweep_from < -1:
+            raise self.error("sweep_from", "must be a target index, or -1 for no sweep")
         _check_deadline(self)
 
 

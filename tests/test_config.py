@@ -68,6 +68,10 @@ def _write(tmp_path: Path, text: str) -> Path:
     ("[motion]\nunreachable_policy = 'ignore'\n", "motion.unreachable_policy"),
     ("[camera.noise]\nstrobe_duty = 1.5\n", "camera.noise.strobe_duty"),
     ("[session]\nstart_pose = 'upside_down'\n", "session.start_pose"),
+    ("[shots]\nexecution = 'glide'\n", "shots.execution"),
+    # a sweep is timed for the simulated arm only: never silently stops on a real one
+    ("[motion]\nbackend = 'franky'\nrobot_ip = '10.0.0.2'\n[shots]\nexecution = 'sweep'\n",
+     "shots.execution: sweep needs motion.backend sim, not 'franky'"),
     ("[start_poses.mine]\npose = [0, 0, 0]\njoints = [0, 0, 0, 0, 0, 0, 0]\n", "start_poses.mine"),
 ])
 def test_bad_values_name_the_key(tmp_path: Path, text: str, key: str):

@@ -4,6 +4,7 @@ writes the inspection folder; a shot that fails is reported, retried once and co
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import threading
 import time
@@ -45,6 +46,15 @@ def targets_along_y(config, count: int, standoff: float) -> m.InspectionTargets:
         normals=targets.normals, profile_ids=np.array([0] * (count - 1) + [1], np.int32))
 
 
+def make_session(make_bus, config, name: str) -> InspectionSession:
+    bus = make_bus(name, config)
+    bus.track_alive()
+    inbox = Inbox(bus)
+    inbox.expect("shots")
+    return InspectionSession(bus, config, inbox, "shots", lambda s: None, lambda *a: "yes",
+                             threading.Event())
+
+
 @pytest.fixture
 def cell(make_bus, port, tmp_path):
     """An in-process motion service (no scene obstacles), optionally a simulated camera
@@ -63,12 +73,7 @@ def cell(make_bus, port, tmp_path):
                                 np.array(config.start_poses[config.session.start_pose].joints))
             cam.start()
             made.append(cam)
-        bus = make_bus("session", config)
-        bus.track_alive()
-        inbox = Inbox(bus)
-        inbox.expect("shots")
-        session = InspectionSession(bus, config, inbox, "shots", lambda s: None,
-                                    lambda *a: "yes", threading.Event())
+        session = make_session(make_bus, config, "session")
         client = make_bus("client", config)
         got: dict[str, list] = {"shots": [], "errors": [], "coverage": []}
         client.subscribe(client.keys.shot, m.Shot, got["shots"].append, queue_size=64)
@@ -190,3 +195,62 @@ def test_a_missed_shot_is_reported_retried_once_and_counted(cell, tmp_path):
             session.name_inspection({"inspection": bad})
     session.name_inspection({"inspection": "demo-1"})
     assert session.inspection_name == "demo-1"
+
+
+def test_a_sweep_shoots_every_target_on_its_way_and_beats_stopping_at_each(cell, make_bus,
+                                                                           tmp_path):
+    """shots.execution sweep: the first profile's seven targets are one continuous motion,
+    each shot the camera frame nearest its passing, posed by the joints at the frame's
+    stamp; the profile of one target is a stop. The same plan executed with stops (a
+    session on the same services) takes longer."""
+    config, motion, session, got = cell(True, "shots.execution=sweep", "motion.sim_speed=1",
+                                        "inspection.range_window_m=0.5",
+                                        "inspection.max_incidence_deg=60",
+                                        "shots.frame_timeout_s=10")
+    targets = targets_along_y(config, 8, 0.25)
+    planned = motion.plan(targets)
+    plan = planned.message
+    assert plan.reachable.all()
+    # the plan's cycle is the sweep's: shorter than its stops
+    assert plan.cycle_time_s < planned.trajectory.cycle_time_s
+    t0 = time.perf_counter()
+    result = session.execute("shots-sweep", plan, interactive=False, targets=targets)
+    swept_s = time.perf_counter() - t0
+    assert result.status == "completed" and result.executed_targets == 8
+    summary = session.summary
+    assert summary["shots_taken"] == 8 and summary["shots_missed"] == 0
+    assert 0 < summary["max_blur_px"] <= config.shots.max_blur_px * 1.1
+    assert wait_until(lambda: len(got["shots"]) == 8, 10)
+    panda = PandaModel()
+    for k, shot in enumerate(sorted(got["shots"], key=lambda s: s.target)):
+        assert shot.target == k and shot.profile_id == (1 if k == 7 else 0)
+        assert np.allclose(shot.T_world_camera, panda.fk(shot.q, CAMERA_FRAME), atol=1e-9)
+        # within half a frame period of its passing: at 64 x 48 (fx about 46 px) the blur
+        # cap lets the camera pass at up to 1 m/s, 17 ms of which are 1.7 cm
+        assert np.abs(shot.T_world_camera[:3, 3]
+                      - shot.T_world_camera_planned[:3, 3]).max() < 1.7e-2
+    index = json.loads((tmp_path / session.inspection_name / "shots" / "index.json")
+                       .read_text())
+    assert index["taken"] == 8 and [e["target"] for e in index["shots"]] == list(range(8))
+    assert all(0 <= e["blur_px"] <= config.shots.max_blur_px * 1.1 for e in index["shots"][:7])
+
+    stops_config = dataclasses.replace(config, shots=dataclasses.replace(config.shots,
+                                                                         execution="stops"))
+    stops = make_session(make_bus, stops_config, "session-stops")
+    time.sleep(0.5)  # the bus sees it
+    t0 = time.perf_counter()
+    result = stops.execute("shots-stops", plan, interactive=False, targets=targets)
+    stopped_s = time.perf_counter() - t0
+    assert result.status == "completed" and stops.summary["shots_taken"] == 8
+    assert swept_s < stopped_s, (swept_s, stopped_s)
+
+
+def test_a_sweep_command_is_refused_unless_the_services_sweep(cell):
+    config, motion, session, got = cell(False)
+    plan = motion.plan(targets_along_y(config, 3, 0.25)).message
+    command = m.MotionCommand(request_id="shots-refused", command="execute",
+                              plan_request_id=plan.request_id, target=1, sweep_from=0)
+    result = session.requests.call("execute", "motion", m.MotionResult, command.request_id,
+                                   lambda: session._motion.put(command), resend=False,
+                                   timeout=10)
+    assert result.status == "failed" and result.reason == "a sweep needs shots.execution sweep"

@@ -16,13 +16,20 @@ from common import messages as m
 from common.admission import Admission
 from common.bus import Bus
 from common.config import Config
-from common.robot import joint_limits
+from common.robot import CAMERA_FRAME, joint_limits
 from common.service import RequestLog, service_main
 from services.motion.collision import CollisionChecker, load_scene_obstacles
 from services.motion.executor import ArmBackend, ArmBusy, ArmError, FollowOutcome, SimulatedArm
 from services.motion.ik import IkSettings, IkSolver
 from services.motion.plan import Planned, plan_path, route, unreachable_summary
-from services.motion.trajectory import Limits, build_trajectory
+from services.motion.sweep import (
+    SAMPLES_PER_INTERVAL,
+    BlurLimit,
+    SweepTrajectory,
+    blur_capped_sweep,
+    swept_cycle_s,
+)
+from services.motion.trajectory import Limits, Trajectory, build_trajectory
 
 log = logging.getLogger("motion")
 
@@ -105,6 +112,10 @@ class MotionService:
                                 motion.unreachable_policy, self.config.pipeline.tgt_motion_delay,
                                 targets.profile_ids)
         msg = planned.message
+        if self.config.shots.execution == "sweep" and planned.trajectory is not None \
+                and msg.reachable.any():
+            msg.cycle_time_s = swept_cycle_s(planned.trajectory, targets.profile_ids,
+                                             self.sweep)
         log.info("plan %s: %d/%d targets reachable, cycle %.1f s, largest joint jump %.3f rad, "
                  "IK %.1f ms", msg.request_id, int(msg.reachable.sum()), len(msg.reachable),
                  msg.cycle_time_s, msg.max_joint_jump_rad, msg.timings_ms.get("ik", 0.0))
@@ -114,6 +125,27 @@ class MotionService:
             while len(self._plans) > PLANS_KEPT:
                 self._plans.popitem(last=False)
         return planned
+
+    def sweep(self, waypoints: np.ndarray, ids: np.ndarray) -> SweepTrajectory:
+        """The sweep through `waypoints`, the camera slow enough for `shots.max_blur_px`
+        at `shots.exposure_ms` on a surface `pipeline.z_offset` away."""
+        with self._model_lock:
+            return blur_capped_sweep(waypoints, ids, self.limits,
+                                     lambda q: self.solver.model.fk(q, CAMERA_FRAME),
+                                     BlurLimit.of(self.config))
+
+    def sweep_reason(self, trajectory: SweepTrajectory) -> str:
+        """Why the sweep's path collides ("" when free): the spline leaves the chords the
+        plan checked, so its own chords are checked, SAMPLES_PER_INTERVAL per interval."""
+        if self.collision is None:
+            return ""
+        u = np.linspace(0.0, 1.0, SAMPLES_PER_INTERVAL * (len(trajectory.waypoints) - 1) + 1)
+        q = trajectory.spline(u)
+        with self._model_lock:
+            for a, b in zip(q, q[1:]):
+                if reason := self.collision.segment_reason(a, b):
+                    return reason
+        return ""
 
     def _on_ik_query(self, targets: m.InspectionTargets) -> Iterator[m.MotionPlan]:
         planned = self.plan(targets)
@@ -193,6 +225,19 @@ class MotionService:
         waypoints = planned.trajectory.waypoints[1:]
         arrivals = np.flatnonzero(ids >= 0)
         first, last = int(arrivals[0]), len(ids) - 1
+        if cmd.sweep_from >= 0:
+            if self.config.shots.execution != "sweep":
+                self._result(cmd, "failed", "a sweep needs shots.execution sweep", total=total)
+                return None
+            if not (0 <= cmd.sweep_from < cmd.target < total and ik.reachable[cmd.sweep_from]
+                    and ik.reachable[cmd.target]):
+                self._result(cmd, "failed", f"no sweep from target {cmd.sweep_from} to "
+                             f"{cmd.target}: both must be reachable targets of plan "
+                             f"{cmd.plan_request_id!r}, in order", total=total)
+                return None
+            first = int(np.flatnonzero(ids == cmd.sweep_from)[0])
+            last = int(np.flatnonzero(ids == cmd.target)[0])
+            return ("sweep", waypoints[first:last + 1], ids[first:last + 1], total, "")
         if cmd.target >= 0:  # one target: the via poses after the target before it, then it
             if cmd.target >= total or not ik.reachable[cmd.target]:
                 self._result(cmd, "failed", f"target {cmd.target} is not a reachable target "
@@ -247,8 +292,15 @@ class MotionService:
              total: int, note: str) -> None:
         try:
             q_now = self.arm.state().q
+            trajectory: Trajectory | SweepTrajectory
             if kind == "move":
                 trajectory = build_trajectory(q_now, goals, self.limits, 0.0, ids)
+            elif kind == "sweep":  # from its first target, where the arm rests
+                trajectory = self.sweep(goals, ids)
+                reason = self.sweep_reason(trajectory)
+                if reason:
+                    self._result(cmd, "failed", f"the sweep collides: {reason}", total=total)
+                    return
             else:  # re-timed from where the arm is now, through the plan's solutions
                 if self.collision is not None:
                     approach, reason = self.route(q_now, goals[0])
@@ -263,7 +315,7 @@ class MotionService:
             log.info("%s %s: %d waypoints, %.1f s", cmd.command, cmd.request_id, len(goals),
                      trajectory.duration_s)
             outcome = self.arm.follow(trajectory)
-            executed = outcome.targets_reached if kind == "plan" else int(
+            executed = outcome.targets_reached if kind != "move" else int(
                 outcome.status == "completed")
             reason = {"completed": note, "stopped": "stopped on request"}.get(
                 outcome.status, outcome.reason)

@@ -11,13 +11,14 @@ A step sends its request and waits for the result through a `RequestClient`
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
 import threading
 import time
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -35,6 +36,9 @@ log = logging.getLogger(__name__)
 # 2.6 ms a target the benchmark measures (collision checks, retreat routes and a shared
 # core take more); 1669 targets on a roll's wall took 22 s on an idle core.
 IK_S_PER_TARGET = 0.05
+# After a sweep ends the session waits at most this long for the next frame to arrive:
+# the camera renders and sends the frame of the last target after the arm's result.
+SWEEP_TAIL_S = 0.5
 
 Asker = Callable[[str, str, list[dict[str, Any]], Any], Any]
 
@@ -63,6 +67,10 @@ class InspectionSession:
         self._object_parts: list[tuple[np.ndarray, np.ndarray]] = []  # per capture
         self._panda = None  # forward kinematics of the measured joints
         self._coverage: m.CoverageMap | None = None  # the newest coverage map
+        self._frame_sub = None  # the camera's frame stream, for sweeps
+        self._frames: list | None = None  # the frames of the running sweep
+        self._frames_until = np.inf  # a frame arriving after this ends the sweep's recording
+        self._frame_after = threading.Event()
 
     # -- plumbing -------------------------------------------------------------------
 
@@ -286,27 +294,43 @@ class InspectionSession:
                                  if self.config.motion.backend == "sim" else 1.0))
         executed, moved_s, worst, squares = 0, 0.0, 0.0, 0.0
         next_report = time.monotonic() + 5.0
+        sweep = self.config.shots.execution == "sweep"
+        # stops: one run per target; sweep: a run per profile's consecutive targets
+        runs = (np.split(reach, np.flatnonzero(np.diff(targets.profile_ids[reach]) != 0) + 1)
+                if sweep else [reach[n:n + 1] for n in range(len(reach))])
+
+        def move(i: int, sweep_from: int = -1) -> None:
+            nonlocal worst, squares, moved_s
+            cid = f"{rid}-exec-{i}" + (f"-from-{sweep_from}" if sweep_from >= 0 else "")
+            command = m.MotionCommand(request_id=cid, command="execute",
+                                      plan_request_id=plan.request_id, target=i,
+                                      sweep_from=sweep_from,
+                                      deadline_s=self.config.session.step_timeout_s)
+            result = self.requests.call("execute", "motion", m.MotionResult, cid,
+                                        lambda: self._motion.put(command),
+                                        resend=False, progress=0.8, while_moving=True,
+                                        timeout=timeout)
+            worst = max(worst, result.tracking_error_max_rad)
+            squares += result.tracking_error_rms_rad ** 2 * result.duration_s
+            moved_s += result.duration_s
+            if result.status != "completed":
+                raise StepFailed("execute", "motion", f"execution {result.status} at "
+                                 f"target {offset + i}: {result.reason}")
+
         try:
-            for n, i in enumerate(reach):
-                cid = f"{rid}-exec-{i}"
-                command = m.MotionCommand(request_id=cid, command="execute",
-                                          plan_request_id=plan.request_id, target=int(i),
-                                          deadline_s=self.config.session.step_timeout_s)
-                result = self.requests.call("execute", "motion", m.MotionResult, cid,
-                                            lambda c=command: self._motion.put(c),
-                                            resend=False, progress=0.8, while_moving=True,
-                                            timeout=timeout)
-                worst = max(worst, result.tracking_error_max_rad)
-                squares += result.tracking_error_rms_rad ** 2 * result.duration_s
-                moved_s += result.duration_s
-                if result.status != "completed":
-                    raise StepFailed("execute", "motion", f"execution {result.status} at "
-                                     f"target {offset + i}: {result.reason}")
-                executed += 1
-                self._shoot(targets, int(i), offset)
+            for run in runs:
+                move(int(run[0]))
+                if len(run) == 1:
+                    executed += 1
+                    self._shoot(targets, int(run[0]), offset)
+                else:
+                    with self._recording_sweep() as (history, frames):
+                        move(int(run[-1]), int(run[0]))
+                    executed += len(run)
+                    self._shoot_sweep(targets, plan, run, offset, history, frames)
                 if time.monotonic() >= next_report:
                     next_report = time.monotonic() + 5.0
-                    self.report("execute", f"target {n + 1}/{len(reach)}, shots taken "
+                    self.report("execute", f"target {executed}/{len(reach)}, shots taken "
                                 f"{self.summary['shots_taken']}, missed "
                                 f"{self.summary['shots_missed']}", 0.8)
         finally:
@@ -354,6 +378,93 @@ class InspectionSession:
             return
         self.summary["shots_missed"] += 1
         self._folder.miss(target, profile, reason)
+        self._timed("shots", t0)
+
+    @contextlib.contextmanager
+    def _recording_sweep(self) -> Iterator[tuple[list, list]]:
+        """The joint states and camera frames that arrive while a sweep runs."""
+        if self._frame_sub is None:
+            self._frame_sub = self.bus.subscribe(
+                self.bus.keys.camera_frame(self.config.camera.camera_id), m.RgbdFrame,
+                self._on_frame, stream=True)
+        history: list = []
+        frames: list = []
+        self._frame_after.clear()
+        self._frames_until = np.inf
+        self.inbox.joint_history, self._frames = history, frames
+        try:
+            yield history, frames
+            self._frames_until = m.now()
+            self._frame_after.wait(SWEEP_TAIL_S)  # the frame of the last target's passing
+        finally:
+            self.inbox.joint_history, self._frames = None, None
+
+    def _on_frame(self, frame: m.RgbdFrame) -> None:
+        frames = self._frames
+        if frames is not None:
+            frames.append(frame)
+            if m.now() > self._frames_until:
+                self._frame_after.set()
+
+    def _shoot_sweep(self, targets: m.InspectionTargets, plan: m.MotionPlan, run: np.ndarray,
+                     offset: int, history: list, frames: list) -> None:
+        """A shot per target of a sweep: the frame stamped nearest the time the arm came
+        nearest the target's configuration, posed by the joints interpolated at its
+        stamp; missed when no frame lies within a frame period of that time."""
+        from common.camera import intrinsics
+        from common.geometry import pose7_to_matrix
+        from common.robot import CAMERA_FRAME, PandaModel
+        from services.motion.sweep import interpolate_joints, nearest_frames, pass_times
+        from services.session.coverage import ShotDepth
+        from services.session.shots import make_shot, sweep_blur_px
+
+        t0 = time.perf_counter()
+        for key in ("shots_taken", "shots_missed"):
+            self.summary.setdefault(key, 0)
+        if self._panda is None:
+            self._panda = PandaModel()
+        cfg = self.config
+        period = 1.0 / cfg.camera.fps
+        frames = sorted(frames, key=lambda f: f.stamp)
+        times = np.array([h[0] for h in history])
+        q = np.array([h[1] for h in history]).reshape(-1, 7)
+        passed = pass_times(times, q, plan.q[run]) if len(times) > 1 else np.full(len(run),
+                                                                                   np.nan)
+        stamps = np.array([f.stamp for f in frames])
+        picked = nearest_frames(stamps, passed) if len(frames) > 1 else np.zeros(len(run), int)
+        fx = intrinsics(cfg.camera)[0][0, 0]
+        # the blur a real exposure would see on the arm's own clock: the simulated arm
+        # plays its trajectories sim_speed times faster
+        exposure_s = cfg.shots.exposure_ms * 1e-3 / (
+            cfg.motion.sim_speed if cfg.motion.backend == "sim" else 1.0)
+        for i, t_pass, k in zip(run, passed, picked):
+            target, profile = offset + int(i), int(targets.profile_ids[i])
+            if not frames or not abs(stamps[k] - t_pass) <= period:
+                reason = (f"no frame within {period * 1e3:.0f} ms of the arm passing the "
+                          f"target during the sweep ({len(frames)} frames)")
+                self.bus.report_error(self.bus.keys.shot, f"shot at target {target} (profile "
+                                      f"{profile}) in a sweep: {reason}; missed",
+                                      f"{self.request_id}-shot-{target}")
+                self.summary["shots_missed"] += 1
+                self._folder.miss(target, profile, reason)
+                continue
+            frame = frames[k]
+            q_frame = interpolate_joints(times, q, np.array([frame.stamp]))[0]
+            shot = make_shot(frame, session_id=self.request_id, target=target,
+                             profile_id=profile, attempt=1,
+                             T_world_camera_planned=pose7_to_matrix(
+                                 targets.camera_poses[i][None])[0],
+                             q=q_frame, T_world_camera=self._panda.fk(q_frame, CAMERA_FRAME),
+                             surface_point=targets.surface_points[i],
+                             normal=targets.normals[i])
+            blur = sweep_blur_px(self._panda, times, q, frame.stamp, shot.standoff_m, fx,
+                                 exposure_s)
+            self._shot_pub.put(shot)
+            self._folder.add(shot)["blur_px"] = round(blur, 3)
+            self._shot_depths.append(ShotDepth.of(shot))
+            self.summary["shots_taken"] += 1
+            self.summary["max_blur_px"] = round(max(self.summary.get("max_blur_px", 0.0),
+                                                    blur), 3)
         self._timed("shots", t0)
 
     def _take_shot(self, targets: m.InspectionTargets, i: int, target: int,

@@ -73,12 +73,16 @@ class Inbox:
         # When the arm was last seen moving: a real arm's execution takes as long as it takes.
         self.arm_moving_at = 0.0
         self.joint_state: m.JointState | None = None  # the newest, for the settle check
+        self.joint_history: list | None = None  # (stamp, q) while a sweep records them
         self._joint_cond = threading.Condition()
         self.bus.subscribe(k.joint_state, m.JointState, self._put_joint_state, stream=True)
 
     def _put_joint_state(self, msg: m.JointState) -> None:
         if msg.moving:
             self.arm_moving_at = time.monotonic()
+        history = self.joint_history
+        if history is not None:
+            history.append((msg.stamp, msg.position[:7].astype(float)))
         with self._joint_cond:
             self.joint_state = msg
             self._joint_cond.notify_all()

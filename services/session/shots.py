@@ -63,6 +63,20 @@ def arm_speed(state: m.JointState) -> float:
     return float(np.abs(state.velocity).max()) if len(state.velocity) else 0.0
 
 
+def sweep_blur_px(model: Any, times: np.ndarray, q: np.ndarray, stamp: float,
+                  standoff_m: float, fx: float, exposure_s: float) -> float:
+    """The smear (px) of a frame exposed around `stamp` of a measured joint history:
+    the camera's image-plane speed between the history's samples either side of it,
+    times the exposure."""
+    from common.robot import CAMERA_FRAME
+    from services.motion.sweep import image_speed_per_u
+
+    i = int(np.clip(np.searchsorted(times, stamp), 1, len(times) - 1))
+    T = np.array([model.fk(q[k], CAMERA_FRAME) for k in (i - 1, i)])
+    speed = image_speed_per_u(T[:, :3, 3], T[:, :3, :3], times[i - 1:i + 1], standoff_m, fx)
+    return float(speed[0]) * exposure_s
+
+
 def make_shot(frame: m.RgbdFrame, *, session_id: str, target: int, profile_id: int,
               attempt: int, T_world_camera_planned: np.ndarray, q: np.ndarray,
               T_world_camera: np.ndarray, surface_point: np.ndarray,
