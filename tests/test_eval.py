@@ -19,7 +19,7 @@ from services.evaluation.thesis import COLUMNS, SAMPLES
 STAGES = ("capture", "perception", "targets", "ik", "total")
 KEYS = ("targets", "reachable_fraction", "normal_error_deg", "standoff_error_mm", "coverage",
         "object_coverage", "planned_normal_error_deg", "inspection", "max_joint_jump_rad",
-        "cycle_time_s", "path_length_m", "runs", "timings_ms")
+        "cycle_time_s", "sweep_cycle_time_s", "path_length_m", "runs", "timings_ms")
 
 
 @pytest.fixture(scope="module")
@@ -63,6 +63,8 @@ def test_eval_writes_every_key_with_sane_values(sheet_result: dict):
     assert r["standoff_error_mm"]["median"] < 10.0
     assert 0.0 < r["coverage"] <= 1.0
     assert r["max_joint_jump_rad"] >= 0.0 and r["cycle_time_s"] > 0.0
+    # the same plan with each profile swept (not shorter yet, docs/evaluation.md#strategies)
+    assert r["sweep_cycle_time_s"] > 0.0
     # a multi-x path over a 0.25 m sheet runs back and forth: longer than one sweep
     assert r["path_length_m"] > 0.25
     t = r["timings_ms"]

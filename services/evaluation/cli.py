@@ -64,7 +64,8 @@ def _print_summary(result: dict[str, Any]) -> None:
           f"{result['axis_from_behind']} of them from behind)")
     print(f"standoff error mm: median {s['median']:.2f}, p95 {s['p95']:.2f}, max {s['max']:.2f}")
     print(f"max joint jump {result['max_joint_jump_rad']:.3f} rad, "
-          f"cycle {result['cycle_time_s']:.1f} s, path {result['path_length_m']:.2f} m")
+          f"cycle {result['cycle_time_s']:.1f} s (swept {result['sweep_cycle_time_s']:.1f} s), "
+          f"path {result['path_length_m']:.2f} m")
     print("median ms: " + ", ".join(f"{k} {v:.0f}" for k, v in t.items()))
 
 
@@ -167,13 +168,21 @@ def all_main(argv: list[str]) -> int:
     return 0
 
 
-STRATEGY_HEAD = ("| scene | mode | strategy | views | stops | cycle s | object coverage | "
-                 "path m |\n|---|---|---|---|---|---|---|---|")
+STRATEGY_HEAD = ("| scene | mode | strategy | views | stops | cycle s | sweep cycle s | "
+                 "stops / sweep | object coverage | path m |\n"
+                 "|---|---|---|---|---|---|---|---|---|---|")
+
+
+def _times(a: float, b: float) -> str:
+    return f"{a / b:.1f}x" if b else "-"
 
 
 def strategy_row(name: str, result: dict[str, Any]) -> str:
+    """`cycle s` with shots.execution stops, `sweep cycle s` with sweep, on the same plan."""
     return (f"| {name} | {result['mode']} | {result['strategy']} | {result['targets']} | "
             f"{result['stops']:.0f} | {result['cycle_time_s']:.1f} | "
+            f"{result['sweep_cycle_time_s']:.1f} | "
+            f"{_times(result['cycle_time_s'], result['sweep_cycle_time_s'])} | "
             f"{result['object_coverage']:.3f} | {result['path_length_m']:.2f} |")
 
 
@@ -181,9 +190,9 @@ def ratio_row(name: str, profiles: dict[str, Any], views: dict[str, Any]) -> str
     """profiles / views: how many times fewer stops, shorter cycle and path; the coverage
     difference in points of the share."""
     def times(key: str) -> str:
-        return f"{profiles[key] / views[key]:.1f}x" if views[key] else "-"
+        return _times(profiles[key], views[key])
     return (f"| {name} | | profiles / views | {times('targets')} | {times('stops')} | "
-            f"{times('cycle_time_s')} | "
+            f"{times('cycle_time_s')} | {times('sweep_cycle_time_s')} | | "
             f"{views['object_coverage'] - profiles['object_coverage']:+.3f} | "
             f"{times('path_length_m')} |")
 
@@ -193,7 +202,8 @@ def strategies_main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(
         prog="surfpath eval strategies",
         description="each scene (in its own profile mode) under both target strategies: "
-                    "views, stops, cycle time, inspected coverage and path length")
+                    "views, stops, cycle time with stops and with sweeps, inspected "
+                    "coverage and path length")
     parser.add_argument("--scenes", nargs="+", metavar="SCENE",
                         help="scene names or files (default: every shipped scene)")
     args, config = _parse(parser, argv, "runs per scene and strategy", "write the figures as JSON")

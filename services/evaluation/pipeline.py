@@ -37,6 +37,7 @@ from services.evaluation.score import (
 from services.motion.collision import CollisionChecker, obstacles_from_scene
 from services.motion.ik import IkSettings, IkSolver
 from services.motion.plan import plan_path
+from services.motion.sweep import BlurLimit, blur_capped_sweep, swept_cycle_s
 from services.motion.trajectory import Limits
 from services.profiler.pipeline import object_surface, process_cloud, profile
 from services.profiler.profiles import parse_mode
@@ -68,6 +69,8 @@ class RunResult:
     max_joint_jump_rad: float  # between any two neighbouring visited targets
     max_joint_jump_in_profile_rad: float  # between neighbours of one profile
     cycle_time_s: float
+    # shots.execution sweep: each profile's run of targets one continuous motion
+    sweep_cycle_time_s: float
     path_length_m: float
     sampling_time_s: float  # (s - 1) / fps of frame arrival + the sampler's processing
     normal_errors_deg: np.ndarray  # reachable targets, at the camera pose IK reached
@@ -155,6 +158,12 @@ class Evaluator:
             lit += int(self.camera.stats.noise.strobe_lit)
         return frames, lit
 
+    def _sweep(self, waypoints: np.ndarray, ids: np.ndarray):
+        """The sweep the motion service would time through a profile's waypoints."""
+        return blur_capped_sweep(waypoints, ids, self.limits,
+                                 lambda q: self.solver.model.fk(q, CAMERA_FRAME),
+                                 BlurLimit.of(self.config))
+
     def run(self, run: int, seed: int) -> RunResult:
         params = self.config.pipeline
         timings: dict[str, float] = {}
@@ -189,6 +198,8 @@ class Evaluator:
                                 targets.profile_ids)
             reachable = planned.ik.success_rate
             jump, cycle = planned.message.max_joint_jump_rad, planned.message.cycle_time_s
+            sweep_cycle = cycle if planned.trajectory is None else swept_cycle_s(
+                planned.trajectory, targets.profile_ids, self._sweep)
             visited = np.flatnonzero(planned.ik.reachable)
             same = targets.profile_ids[visited][1:] == targets.profile_ids[visited][:-1]
             steps = np.abs(np.diff(planned.ik.q[visited], axis=0)).max(axis=1) \
@@ -201,6 +212,7 @@ class Evaluator:
                            for i in np.flatnonzero(~planned.ik.reachable)]
         else:
             reachable, jump, cycle, jump_in_profile = 0.0, 0.0, 0.0, 0.0
+            sweep_cycle = 0.0
         t4 = time.perf_counter()
         timings = {"capture": 1e3 * (t1 - t0), "perception": 1e3 * (t2 - t1),
                    "targets": 1e3 * (t3 - t2), "ik": 1e3 * (t4 - t3),
@@ -217,7 +229,7 @@ class Evaluator:
             profile_points=len(points), targets=len(targets), stops=len(reached),
             reachable_fraction=reachable,
             max_joint_jump_rad=jump, max_joint_jump_in_profile_rad=jump_in_profile,
-            cycle_time_s=cycle, path_length_m=targets.path_length_m
+            cycle_time_s=cycle, sweep_cycle_time_s=sweep_cycle, path_length_m=targets.path_length_m
             if len(targets) > 1 else 0.0,
             sampling_time_s=(self.samples - 1) / self.config.camera.fps + (t_sampled - t1),
             normal_errors_deg=errors.normal_error_deg,
@@ -287,6 +299,7 @@ def summarise(scene: Scene, config: Config, mode: str, samples: int, seed: int,
         "max_joint_jump_rad": mean("max_joint_jump_rad"),
         "max_joint_jump_in_profile_rad": mean("max_joint_jump_in_profile_rad"),
         "cycle_time_s": mean("cycle_time_s"),
+        "sweep_cycle_time_s": mean("sweep_cycle_time_s"),
         "path_length_m": mean("path_length_m"),
         "runs": [r.targets for r in results],
         "timings_ms": timings,
