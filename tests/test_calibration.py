@@ -118,6 +118,7 @@ def test_through_the_services_the_replayed_views_calibrate_the_camera(stack_fact
                                            "SURFPATH__MOTION__SIM_SPEED": "10"})
     final = run_session(bus, "replay", {"yes": True, "execute": True, "path": str(views),
                                         "offset": [0.0, 0.0, 0.0]}, timeout=60, echo=lambda s: None)
+    bus.close()  # an open session keeps pytest from exiting
     assert final.state == "done", final.message
     summary = final.outcome["summary"]
     assert summary["shots_taken"] == summary["executed_targets"] >= 6, summary

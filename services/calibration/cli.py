@@ -196,7 +196,10 @@ def write_views_path(path: Path, scene: Scene, T_views: np.ndarray, q_views: np.
     from services.targets.generate import targets_from_camera_poses
     from services.targets.paths import SavedPath, new_metadata, save_path
 
-    targets = targets_from_camera_poses(matrix_to_pose7(T_views), distance_m)
+    # a profile of its own per view: shots.execution = "sweep" stops at one-target
+    # profiles, and a calibration shot needs the arm at rest
+    targets = targets_from_camera_poses(matrix_to_pose7(T_views), distance_m,
+                                        np.arange(len(T_views), dtype=np.int32))
     return save_path(path, SavedPath(targets, new_metadata(scene.name, source="calibration"),
                                      q_views))
 
