@@ -14,6 +14,7 @@ line `--set section.key=value`. Values in overrides are parsed as TOML literals
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import tomllib
 import typing
@@ -151,7 +152,16 @@ class CameraConfig:
     bag_file: str = param("", doc="RealSense recording to play back, .bag or .db3 "
                               "(backend bag; surfpath camera record writes one)")
     serial: str = param("", doc="RealSense serial number; empty: the first device")
+    sim_mount: list[float] = param([], doc="the mount the simulated camera really has, as "
+                                   "robot.camera_mount; frames are still posed with "
+                                   "robot.camera_mount, as a real camera's are (a camera to "
+                                   "calibrate); empty: robot.camera_mount")
     noise: NoiseConfig = field(default_factory=NoiseConfig)
+
+    def __post_init__(self) -> None:
+        if len(self.sim_mount) not in (0, 6):
+            raise ConfigError(f"camera.sim_mount: expected none or 6 numbers [x, y, z, roll, "
+                              f"pitch, yaw], got {len(self.sim_mount)}")
 
 
 @dataclass
@@ -163,10 +173,31 @@ class SamplerConfig:
                                     doc="wait this long for a capture's frames on the stream")
 
 
+# The original's D435 mount (common/robot.py DEFAULT_CAMERA_MOUNT, which this must equal).
+_CAMERA_MOUNT = [0.0575, -0.0325, -0.035, 0.0, 0.0, 1.5707963267948966]
+
+
 @dataclass
 class RobotConfig:
     model: str = param("panda", choices=("panda", "fr3"),
                        doc="the arm, for IK, collision checks and the camera's kinematics")
+    camera_mount: list[float] = param(_CAMERA_MOUNT, doc="the camera's colour optical frame "
+                                      "(z out of the lens, x right, y down the image) in the "
+                                      "hand frame panda_hand: x y z (m), roll pitch yaw (URDF "
+                                      "fixed-axis rpy, rad); default the original's D435 mount; "
+                                      "surfpath calibrate hand-eye measures it")
+
+    def __post_init__(self) -> None:
+        mount = self.camera_mount
+        if len(mount) != 6:
+            raise ConfigError(f"robot.camera_mount: expected 6 numbers [x, y, z, roll, pitch, "
+                              f"yaw], got {len(mount)}")
+        if any(abs(v) > 1.0 for v in mount[:3]):
+            raise ConfigError(f"robot.camera_mount: the camera is more than 1 m from the hand "
+                              f"({mount[:3]})")
+        if any(not abs(v) <= 2 * math.pi for v in mount[3:]):
+            raise ConfigError(f"robot.camera_mount: angles must be within +-2 pi rad, got "
+                              f"{mount[3:]}")
 
 
 @dataclass

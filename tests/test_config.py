@@ -73,6 +73,10 @@ def _write(tmp_path: Path, text: str) -> Path:
     ("[motion]\nbackend = 'franky'\nrobot_ip = '10.0.0.2'\n[shots]\nexecution = 'sweep'\n",
      "shots.execution: sweep needs motion.backend sim, not 'franky'"),
     ("[start_poses.mine]\npose = [0, 0, 0]\njoints = [0, 0, 0, 0, 0, 0, 0]\n", "start_poses.mine"),
+    ("[robot]\ncamera_mount = [0.05, 0, 0]\n", "robot.camera_mount"),
+    ("[robot]\ncamera_mount = [0.05, 0, 0, 0, 0, 'pi']\n", "robot.camera_mount[5]"),
+    ("[robot]\ncamera_mount = 0.05\n", "robot.camera_mount"),
+    ("[robot]\ncamera_mount = [5.0, 0, 0, 0, 0, 0]\n", "robot.camera_mount"),
 ])
 def test_bad_values_name_the_key(tmp_path: Path, text: str, key: str):
     with pytest.raises(ConfigError) as info:

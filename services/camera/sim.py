@@ -22,8 +22,8 @@ from common.camera import intrinsics
 from common.config import CameraConfig, ConfigError, NoiseConfig, build, to_dict
 from common.geometry import camera_rays, rotate
 from common.messages import CameraInfo, RgbdFrame
-from common.robot import CAMERA_FRAME, T_HAND_CAMERA, PandaModel, collision_meshes
-from common.scene import Scene
+from common.robot import CAMERA_FRAME, PandaModel, collision_meshes, hand_camera, selected_mount
+from common.scene import Scene, Texture
 from services.camera.noise import NoiseModel, NoiseReport
 
 DEPTH_SCALE = 0.001  # metres per depth unit: uint16 millimetres
@@ -74,9 +74,15 @@ class SimulatedCamera:
     model_name = "Intel RealSense D435 (simulated)"
 
     def __init__(self, scene: Scene, camera: CameraConfig, occlude_robot: bool = True,
-                 nthreads: int = 1, adaptive: bool = True):
+                 nthreads: int = 1, adaptive: bool = True,
+                 camera_mount: tuple[float, ...] | None = None):
         self.scene = scene
         self.camera = camera
+        # the mount the frames are rendered from (default: the selected one); another
+        # simulates a camera whose true mount differs from the configured one: its frames
+        # are then posed with the configured mount, as a real camera's are
+        self.camera_mount = selected_mount() if camera_mount is None else tuple(camera_mount)
+        self._posed_by: PandaModel | None = None
         self.K, self.width, self.height = intrinsics(camera)
         self.nthreads = nthreads
         self.occlude_robot = occlude_robot
@@ -99,9 +105,12 @@ class SimulatedCamera:
                                                                           self._gw - 1)
         self._raycast = o3d.t.geometry.RaycastingScene()
         colors = []
+        self._textures: list[tuple[int, Texture]] = []  # (geometry id, texture)
         for obj in scene.objects:
-            self._raycast.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(obj.mesh))
+            gid = self._raycast.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(obj.mesh))
             colors.append(obj.color)
+            if obj.texture is not None:
+                self._textures.append((gid, obj.texture))
         # colour lookup [geometry row, light level] -> rgb; rows: scene objects, no
         # return, robot
         self._background_id = len(colors)
@@ -130,7 +139,7 @@ class SimulatedCamera:
     # ----------------------------------------------------------------------------------
     def _load_robot(self) -> None:
         rigid: list[o3d.geometry.TriangleMesh] = []
-        T_camera_hand = np.linalg.inv(T_HAND_CAMERA)
+        T_camera_hand = np.linalg.inv(hand_camera(self.camera_mount))
         # link7 in the hand frame: the flange offset and the hand's -45 deg about z
         model = self.panda()
         model.set_q(np.zeros(7))
@@ -162,7 +171,7 @@ class SimulatedCamera:
 
     def panda(self) -> PandaModel:
         if self._model is None:
-            self._model = PandaModel()
+            self._model = PandaModel(camera_mount=self.camera_mount)
         return self._model
 
     def info(self) -> CameraInfo:
@@ -170,17 +179,24 @@ class SimulatedCamera:
         return CameraInfo(camera_id=c.camera_id, model=self.model_name, width=self.width,
                           height=self.height, K=self.K, depth_scale=DEPTH_SCALE, fps=c.fps,
                           depth_min_m=c.depth_min_m, depth_max_m=c.depth_max_m,
-                          T_hand_camera=T_HAND_CAMERA)
+                          T_hand_camera=hand_camera())
 
     def camera_pose(self, q: np.ndarray) -> np.ndarray:
-        return self.panda().fk(np.asarray(q, dtype=float), CAMERA_FRAME)
+        """The pose the frames at `q` are posed with: the configured mount's."""
+        if self.camera_mount == selected_mount():
+            return self.panda().fk(np.asarray(q, dtype=float), CAMERA_FRAME)
+        if self._posed_by is None:
+            self._posed_by = PandaModel()
+        return self._posed_by.fk(np.asarray(q, dtype=float), CAMERA_FRAME)
 
     def render(self, q: np.ndarray, seq: int = 0, stamp: float | None = None) -> RgbdFrame:
         """The frame seen with the arm at joint positions `q` (7 values, rad)."""
         q = np.asarray(q, dtype=float)
         if q.shape != (7,) or not np.isfinite(q).all():
             raise ValueError(f"q: expected 7 finite joint positions, got shape {q.shape}")
-        return self.render_at(self.camera_pose(q), seq=seq, stamp=stamp, q=q)
+        frame = self.render_at(self.panda().fk(q, CAMERA_FRAME), seq=seq, stamp=stamp, q=q)
+        frame.T_world_camera = self.camera_pose(q)
+        return frame
 
     def render_at(self, T_world_camera: np.ndarray, seq: int = 0, stamp: float | None = None,
                   q: np.ndarray | None = None) -> RgbdFrame:
@@ -212,6 +228,7 @@ class SimulatedCamera:
         hit = np.isfinite(t) & (t >= c.depth_min_m) & (t <= c.depth_max_m)
         depth_m = np.where(hit, t, 0.0).astype(np.float32).reshape(self.height, self.width)
         color = self._shade(albedo_idx, cos, stamp)
+        self._print_textures(color, albedo_idx, t, cos, T)
         t3 = time.perf_counter()
         noisy, report = self.noise.apply(depth_m, cos.reshape(self.height, self.width), stamp)
         depth = np.round(noisy * (1.0 / DEPTH_SCALE)).astype(np.uint16)
@@ -366,6 +383,24 @@ class SimulatedCamera:
         v, u = np.mgrid[v0:v1, u0:u1]
         return (v * self.width + u).ravel()
 
+    def _print_textures(self, rgb: np.ndarray, albedo_idx: np.ndarray, t: np.ndarray,
+                        cos: np.ndarray, T_world_camera: np.ndarray) -> None:
+        """Colour the pixels that see a textured object from its image at the hit point
+        (bilinear), under the same headlight as `_shade`; in place."""
+        flat = rgb.reshape(-1, 3)
+        for gid, texture in self._textures:
+            pixels = np.flatnonzero(albedo_idx == gid)
+            if pixels.size == 0:
+                continue
+            # unit-z rays: the hit distance is the depth, so the point is ray * depth
+            points = self._dirs[pixels].astype(float) * t[pixels, None]
+            T = np.linalg.inv(texture.T_world_texture) @ T_world_camera
+            uv = (points @ T[:2, :3].T + T[:2, 3]) / texture.texel_m - 0.5  # texel centres
+            grey = _bilinear(texture.image, uv)
+            light = AMBIENT + (1.0 - AMBIENT) * np.clip(cos[pixels], 0.0, 1.0)
+            flat[pixels] = (np.clip(grey * light, 0.0, 1.0) * 255.0 + 0.5).astype(
+                np.uint8)[:, None]
+
     def _shade(self, albedo_idx: np.ndarray, cos: np.ndarray, stamp: float) -> np.ndarray:
         """Lambertian shading under a headlight: edges and slopes show as brightness steps;
         a lit strobe brightens the region it lights."""
@@ -375,3 +410,18 @@ class SimulatedCamera:
             lit = self.noise.lit_flat
             rgb.reshape(-1, 3)[lit] = self._lut_lit[albedo_idx[lit], level[lit]]
         return rgb
+
+
+def _bilinear(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """`image` sampled at (N, 2) column, row coordinates (texel centres at integers),
+    clamped at the border."""
+    h, w = image.shape
+    u = np.clip(uv[:, 0], 0.0, w - 1.0)
+    v = np.clip(uv[:, 1], 0.0, h - 1.0)
+    u0 = np.minimum(u.astype(np.int64), w - 2)
+    v0 = np.minimum(v.astype(np.int64), h - 2)
+    fu, fv = u - u0, v - v0
+    top = image[v0, u0] * (1 - fu) + image[v0, u0 + 1] * fu
+    bottom = image[v0 + 1, u0] * (1 - fu) + image[v0 + 1, u0 + 1] * fu
+    out: np.ndarray = top * (1 - fv) + bottom * fv
+    return out

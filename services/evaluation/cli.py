@@ -26,6 +26,7 @@ from common.cli import command
 from common.config import add_config_args, config_from_args
 from common.log import setup_logging
 from common.pipeline import PerceptionError
+from common.robot import select_model
 from common.scene import SceneError, load_scene, scene_names
 from services.evaluation.pipeline import EvaluationError, evaluate
 from services.evaluation.report import plot_scene
@@ -78,7 +79,9 @@ def _parse(parser: argparse.ArgumentParser, argv: list[str], runs_help: str,
     add_config_args(parser)
     args = parser.parse_args(argv)
     setup_logging("eval")
-    return args, config_from_args(args)
+    config = config_from_args(args)
+    select_model(config.robot.model, config.robot.camera_mount)  # IK's and the camera's arm
+    return args, config
 
 
 @command("surfpath eval", USAGE_ERRORS)
@@ -111,6 +114,7 @@ def thesis_main(argv: list[str]) -> int:
     setup_logging("eval")
     t0 = time.perf_counter()
     config = config_from_args(args)
+    select_model(config.robot.model, config.robot.camera_mount)
     table = run_table(config, args.runs, args.seed, args.mode,
                       progress=lambda line: print(line, flush=True))
     print(format_table(table))
@@ -140,15 +144,17 @@ def all_main(argv: list[str]) -> int:
         description="score every shipped scene (each in its own profile mode) in one run; "
                     "writes OUT.json and, beside it, OUT-<scene>.png per scene")
     parser.add_argument("--scenes", nargs="+", metavar="SCENE",
-                        help="scene names or files (default: every shipped scene)")
+                        help="scene names or files (default: every shipped scene but "
+                             "the calibration boards)")
     args, config = _parse(parser, argv, "runs per scene", "write the figures as JSON, plots beside")
     t0 = time.perf_counter()
-    names = args.scenes or scene_names()
+    scenes = [load_scene(name) for name in args.scenes or scene_names()]
+    if not args.scenes:  # a calibration board is no inspection task
+        scenes = [scene for scene in scenes if not scene.boards()]
     results: dict[str, Any] = {}
     rows = []
-    for k, name in enumerate(names, 1):
-        scene = load_scene(name)
-        print(f"[eval all] scene {k}/{len(names)}: {scene.name} ({scene.mode or 'default mode'})",
+    for k, scene in enumerate(scenes, 1):
+        print(f"[eval all] scene {k}/{len(scenes)}: {scene.name} ({scene.mode or 'default mode'})",
               flush=True)
         summary, runs = evaluate(scene, config, scene.mode, None, args.runs, args.seed,
                                  progress=lambda line: print(line, flush=True))
@@ -163,7 +169,7 @@ def all_main(argv: list[str]) -> int:
             summary["plot"] = png.name
     print(TABLE_HEAD)
     print("\n".join(rows))
-    print(f"evaluated {len(names)} scene(s) in {time.perf_counter() - t0:.1f} s")
+    print(f"evaluated {len(scenes)} scene(s) in {time.perf_counter() - t0:.1f} s")
     _write_json(args.json, {"scenes": results, "runs": args.runs, "seed": args.seed})
     return 0
 
