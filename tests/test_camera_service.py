@@ -143,3 +143,20 @@ def test_realsense_without_a_device_fails_clearly():
     with pytest.raises(RealSenseError, match="no RealSense device"):
         RealSenseCamera(Config().camera)
 
+
+
+def test_the_joint_history_gives_the_joints_between_the_states_around_a_stamp():
+    from services.camera.service import JointHistory
+
+    q0 = np.zeros(7)
+    history = JointHistory(q0)
+    np.testing.assert_array_equal(history.at(5.0), q0)  # no state yet: the start joints
+    for k in range(11):  # joint 1 ramps 1 rad/s, states 10 ms apart
+        history.add(10.0 + 0.01 * k, q0 + np.eye(7)[0] * 0.01 * k)
+    history.add(10.05, q0 + 9.0)  # out of order: ignored
+    np.testing.assert_allclose(history.at(10.035)[0], 0.035)
+    np.testing.assert_allclose(history.at(9.0)[0], 0.0)  # before the history: its oldest
+    np.testing.assert_allclose(history.at(11.0)[0], 0.1)  # after it: the newest
+    np.testing.assert_allclose(history.newest[0], 0.1)
+    history.add(10.1 + JointHistory.HISTORY_S + 0.5, q0)
+    np.testing.assert_allclose(history.at(10.035), q0)  # older states are dropped

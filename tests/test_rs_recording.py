@@ -128,3 +128,42 @@ def test_an_inspection_from_a_recording_plans_the_simulated_camera_s_targets(
     # noise off, the same depth bit for bit: the same cloud, so the same targets
     np.testing.assert_allclose(recorded.surface_points, simulated.surface_points, atol=1e-9)
     np.testing.assert_allclose(recorded.camera_poses, simulated.camera_poses, atol=1e-9)
+
+
+def test_a_live_frame_is_stamped_by_its_device_clock_only_on_the_host_clock():
+    import pyrealsense2 as rs
+
+    from services.camera.realsense import MAX_STAMP_OFFSET_S, device_stamp
+
+    arrival = 1000.0
+    taken_ms = (arrival - 0.04) * 1e3  # exposed 40 ms before it arrived
+    for domain in (rs.timestamp_domain.global_time, rs.timestamp_domain.system_time):
+        assert device_stamp(taken_ms, domain, arrival, rs) == pytest.approx(arrival - 0.04)
+    # a hardware clock counts from the device's start, a stale clock is far off
+    assert device_stamp(taken_ms, rs.timestamp_domain.hardware_clock, arrival, rs) == arrival
+    far = (arrival - 2 * MAX_STAMP_OFFSET_S) * 1e3
+    assert device_stamp(far, rs.timestamp_domain.global_time, arrival, rs) == arrival
+
+
+def test_a_played_frame_is_posed_by_the_joints_at_its_stamp(tmp_path: Path):
+    from common.robot import CAMERA_FRAME, PandaModel
+
+    config = load_config(overrides=SMALL, env={})
+    frames, q = _frames(config, 2)
+    path = tmp_path / "default.db3"
+    write_recording(path, frames, config.camera.fps)
+    asked: list[float] = []
+
+    def joints_at(stamp: float) -> np.ndarray:
+        asked.append(stamp)
+        return q + 0.1
+
+    camera = RealSenseCamera(config.camera, bag_file=path)
+    try:
+        before = time.time()
+        frame = camera.render(q, joints_at=joints_at)
+    finally:
+        camera.close()
+    # a recording's timestamps are from when it was recorded: stamped on arrival
+    assert asked == [frame.stamp] and before <= frame.stamp <= time.time()
+    np.testing.assert_allclose(frame.T_world_camera, PandaModel().fk(q + 0.1, CAMERA_FRAME))

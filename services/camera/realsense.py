@@ -1,14 +1,19 @@
 """The RealSense backend: a live D435 (depth aligned to colour) or a `.bag` recording.
 
 Same interface as the simulated camera (`info()`, `render(q, seq, stamp)`); the frame's
-pose still comes from Panda forward kinematics of the joint state, since the camera is
-on the hand. `pyrealsense2` is an optional extra (`pip install 'surfpath[realsense]'`),
+pose comes from the arm's forward kinematics, since the camera is on the hand. A live
+device's frame is stamped at its device timestamp when librealsense puts that on the host
+clock (global or system time; a hardware clock has another origin), and posed by the
+joints at that time (`render(..., joints_at=...)`, the camera service's joint history);
+a recording's timestamps are from when it was recorded, so its frames are stamped and
+posed on arrival. `pyrealsense2` is an optional extra (`pip install 'surfpath[realsense]'`),
 imported only when a RealSense backend is used.
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +24,9 @@ from common.messages import CameraInfo, RgbdFrame
 from common.robot import CAMERA_FRAME, PandaModel, hand_camera
 
 FRAME_TIMEOUT_MS = 5000
+# a device timestamp further than this from the arrival is not on the host clock
+# (a clock not synchronised yet, or a recording's time): the arrival is used instead
+MAX_STAMP_OFFSET_S = 1.0
 
 
 class RealSenseError(RuntimeError):
@@ -58,6 +66,15 @@ def _aligned(depth: Any, color: Any) -> bool:
     extrinsics = depth.get_extrinsics_to(color)
     return same and np.allclose(extrinsics.rotation, np.eye(3).ravel()) and np.allclose(
         extrinsics.translation, 0.0)
+
+
+def device_stamp(timestamp_ms: float, domain: Any, arrival: float, rs: Any) -> float:
+    """When a live frame was taken (s, host clock): its device timestamp where librealsense
+    gives it on the host clock and it is within MAX_STAMP_OFFSET_S of `arrival`, else the
+    arrival."""
+    on_host_clock = domain in (rs.timestamp_domain.global_time, rs.timestamp_domain.system_time)
+    stamp = timestamp_ms / 1e3
+    return stamp if on_host_clock and abs(stamp - arrival) <= MAX_STAMP_OFFSET_S else arrival
 
 
 class RealSenseCamera:
@@ -110,11 +127,21 @@ class RealSenseCamera:
                           fps=c.fps, depth_min_m=c.depth_min_m, depth_max_m=c.depth_max_m,
                           T_hand_camera=hand_camera())
 
-    def render(self, q: np.ndarray, seq: int = 0, stamp: float | None = None) -> RgbdFrame:
+    def render(self, q: np.ndarray, seq: int = 0, stamp: float | None = None,
+               joints_at: Callable[[float], np.ndarray] | None = None) -> RgbdFrame:
+        """The next frame, posed by `q`, or by `joints_at(its stamp)` when given."""
         try:
             frames = self.pipeline.wait_for_frames(FRAME_TIMEOUT_MS)
         except RuntimeError as exc:
             raise RealSenseError(f"no frame within {FRAME_TIMEOUT_MS} ms: {exc}") from None
+        arrival = time.time()
+        if stamp is None:
+            stamp = arrival
+            if self.bag_file is None:
+                stamp = device_stamp(frames.get_timestamp(), frames.get_frame_timestamp_domain(),
+                                     arrival, self.rs)
+        if joints_at is not None:
+            q = joints_at(stamp)
         aligned = frames if self.align is None else self.align.process(frames)
         depth = np.asanyarray(aligned.get_depth_frame().get_data()).copy()
         color_frame = aligned.get_color_frame()
@@ -125,7 +152,7 @@ class RealSenseCamera:
             self._model = PandaModel()
         T = self._model.fk(np.asarray(q, dtype=float), CAMERA_FRAME)
         return RgbdFrame(camera_id=self.camera.camera_id, seq=seq,
-                         stamp=time.time() if stamp is None else stamp, width=self.width,
+                         stamp=stamp, width=self.width,
                          height=self.height, K=self.K, depth=depth,
                          depth_scale=float(self.depth_scale), color=color, T_world_camera=T,
                          exposure_us=exposure)

@@ -1,9 +1,12 @@
-"""The camera service: streams RGB-D frames posed by the newest joint state.
+"""The camera service: streams RGB-D frames posed by the arm's joints when each was taken.
 
 One render thread owns the backend (a RaycastingScene is not thread-safe): it renders
 at `camera.fps` on a fixed clock, so frame k is stamped start + k / fps whatever the
 render time, publishes on a stream publisher that drops under congestion (a slow
-subscriber never slows it), and hands fresh frames to pending captures. A capture query
+subscriber never slows it), and hands fresh frames to pending captures. The simulated
+camera renders from the newest joint state, so that is its pose; a real camera's frame is
+posed at its device timestamp, by the joints interpolated between the states around it
+(`JointHistory`), since the arm moves between the exposure and the frame's arrival. A capture query
 (CaptureRequest) is answered with the next `samples` frames, which have consecutive seq
 numbers and stamps 1/fps apart, each as soon as it is rendered: the sampler turns a frame
 into points while the next is rendered, instead of all of them after the last.
@@ -12,6 +15,7 @@ into points while the next is rendered, instead of all of them after the last.
 from __future__ import annotations
 
 import argparse
+import collections
 import logging
 import queue
 import threading
@@ -56,6 +60,49 @@ def joint_positions(msg: JointState) -> np.ndarray:
     return msg.position[[index[name] for name in ARM_JOINTS]].astype(float)
 
 
+class JointHistory:
+    """The last `HISTORY_S` of joint states, to pose a frame at the time it was taken."""
+
+    HISTORY_S = 2.0
+
+    def __init__(self, start_q: np.ndarray):
+        self._stamps: collections.deque[float] = collections.deque()
+        self._q: collections.deque[np.ndarray] = collections.deque()
+        self._newest = np.asarray(start_q, dtype=float)
+        self._lock = threading.Lock()
+
+    def add(self, stamp: float, q: np.ndarray) -> None:
+        with self._lock:
+            if self._stamps and stamp <= self._stamps[-1]:
+                return  # out of order or repeated: the newer one is kept
+            self._stamps.append(stamp)
+            self._q.append(q)
+            self._newest = q
+            while self._stamps[0] < stamp - self.HISTORY_S:
+                self._stamps.popleft()
+                self._q.popleft()
+
+    @property
+    def newest(self) -> np.ndarray:
+        with self._lock:
+            return self._newest.copy()
+
+    def at(self, stamp: float) -> np.ndarray:
+        """The joints at `stamp`, linear between the states around it; outside the
+        history, the nearest end's (the arm's state is all there is to go by)."""
+        with self._lock:
+            if len(self._stamps) < 2:
+                return self._newest.copy()
+            stamps = np.fromiter(self._stamps, float, len(self._stamps))
+            i = int(np.searchsorted(stamps, stamp))
+            if i == 0:
+                return self._q[0].copy()
+            if i == len(stamps):
+                return self._q[-1].copy()
+            w = (stamp - stamps[i - 1]) / (stamps[i] - stamps[i - 1])
+            return (1.0 - w) * self._q[i - 1] + w * self._q[i]
+
+
 @dataclass
 class _Capture:
     samples: int
@@ -68,8 +115,7 @@ class CameraService:
         self.bus, self.config, self.backend = bus, config, backend
         self.camera_id = config.camera.camera_id
         self.fps = config.camera.fps
-        self._q = np.asarray(start_q, dtype=float)
-        self._q_lock = threading.Lock()
+        self.joints = JointHistory(start_q)
         self._captures: list[_Capture] = []
         self._captures_lock = threading.Lock()
         self._stop = threading.Event()
@@ -99,13 +145,10 @@ class CameraService:
 
     @property
     def q(self) -> np.ndarray:
-        with self._q_lock:
-            return self._q.copy()
+        return self.joints.newest
 
     def _on_joint_state(self, msg: JointState) -> None:
-        q = joint_positions(msg)
-        with self._q_lock:
-            self._q = q
+        self.joints.add(msg.stamp, joint_positions(msg))
 
     def _on_capture(self, request: CaptureRequest) -> Iterable[RgbdFrame]:
         if request.samples > MAX_SAMPLES:
@@ -168,7 +211,8 @@ class CameraService:
                     stamp = start + seq * period
             t0 = time.perf_counter()
             try:
-                frame = self.backend.render(self.q, seq=seq, stamp=None if paced else stamp)
+                frame = (self.backend.render(self.q, seq=seq, joints_at=self.joints.at)
+                         if paced else self.backend.render(self.q, seq=seq, stamp=stamp))
             except Exception as exc:  # report, keep the stream alive
                 self.render_errors += 1
                 self.bus.report_error(self.bus.keys.camera_frame(self.camera_id),
