@@ -135,3 +135,62 @@ def test_the_ik_step_waits_longer_for_a_plan_of_many_targets(make_bus, port):
     plan = session.check_ik(targets)
     assert plan.reachable.sum() == answer.reachable.sum() == 40
     assert session.summary["reachable"] == 40
+
+
+def test_a_motion_sent_before_the_motion_service_is_up_runs_when_it_comes_up(make_bus, port):
+    """`surfpath up` then at once `surfpath inspect`: the first process of a service that
+    was not up when the request went out never held it, so it is sent again (not failed
+    as a restart); a motion service that restarts during a motion still fails the step."""
+    import threading
+
+    from common.bus import Bus
+    from common.config import load_config
+    from conftest import bus_overrides
+    from services.motion.service import MotionService
+    from services.session.requests import Inbox, RequestClient, StepFailed
+
+    config = load_config(overrides=bus_overrides(port), env={})
+    bus = make_bus("session", config)
+    bus.track_alive()
+    inbox = Inbox(bus)
+    inbox.expect("late")
+    requests = RequestClient(bus, config, inbox, threading.Event(), lambda *a: None)
+    motion_pub = bus.publisher(bus.keys.motion_command, m.MotionCommand)
+    move = m.MotionCommand(request_id="late-move", command="move_to", start_pose="down_med")
+    services: list[MotionService] = []
+
+    def start_motion() -> None:  # as common.service starts one: announced once serving
+        time.sleep(1.0)
+        service = MotionService(Bus(config, "motion"), config, scene="")
+        services.append(service)
+        service.start()
+        service.bus.announce()
+
+    threading.Thread(target=start_motion, daemon=True).start()
+    try:
+        result = requests.call("start_pose", "motion", m.MotionResult, "late-move",
+                               lambda: motion_pub.put(move), resend=False)
+        assert result.status == "completed"
+
+        def restart_motion() -> None:  # killed in the middle of its motion
+            time.sleep(0.5)
+            services[-1].stop()
+            services[-1].bus.close()
+            start_motion()
+
+        away = m.MotionCommand(request_id="late-away", command="move_to",
+                               start_pose="front_low")
+        threading.Thread(target=restart_motion, daemon=True).start()
+        try:  # the process stopping reports its motion stopped, or it is found restarted
+            outcome = requests.call("start_pose", "motion", m.MotionResult, "late-away",
+                                    lambda: motion_pub.put(away), resend=False).status
+        except StepFailed as exc:
+            outcome = str(exc)
+        assert outcome == "stopped" or "restarted during the step" in outcome, outcome
+        assert wait_until(lambda: len(services) == 2, 10)
+        time.sleep(1.0)
+        assert services[-1].admission.served == 0, "the new process was sent the motion"
+    finally:
+        for service in services:
+            service.stop()
+            service.bus.close()

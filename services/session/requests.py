@@ -178,6 +178,9 @@ class RequestClient:
         timeout does not end the wait while the arm is seen moving."""
         since = time.monotonic() if since is None else since
         again = again or send
+        # a service not up when the request went out, that comes up later, never held it:
+        # its first process is an arrival, not a restart
+        absent = service not in self.bus.alive_services()
         send()
         timeout = timeout or self.config.session.step_timeout_s
         started = time.monotonic()
@@ -209,7 +212,11 @@ class RequestClient:
                 next_check = now + 0.5
                 alive = service in self.bus.alive_services()
                 restarted = self.bus.started_since(service, since)
-                if not alive and lost_since is None:
+                if alive and absent and restarted:
+                    log.info("[%s] %s is up; sending the request again", step, service)
+                    since, lost_since, deadline = now, None, now + timeout
+                    again()
+                elif not alive and lost_since is None:
                     lost_since = now
                     log.warning("[%s] %s is not alive; waiting for it to come back", step, service)
                 elif restarted:
@@ -224,9 +231,13 @@ class RequestClient:
                                 step, service)
                     lost_since, deadline = None, now + timeout
                     again()
-                if lost_since is not None and now - lost_since > LOST_SERVICE_S:
+                absent = absent and not alive
+                # one not up yet (`surfpath up` still starting it) has the step's time
+                if lost_since is not None and now - lost_since > (timeout if absent
+                                                                  else LOST_SERVICE_S):
                     raise StepFailed(step, service, f"service {service} is not running "
-                                     f"(gone for {now - lost_since:.0f} s)")
+                                     f"({'never came up' if absent else 'gone'} for "
+                                     f"{now - lost_since:.0f} s)")
             if now > deadline and while_moving and now - self.inbox.arm_moving_at < ARM_QUIET_S:
                 deadline = now + ARM_QUIET_S
             if now > deadline:
