@@ -124,11 +124,13 @@ def test_live_viewer_logs_the_bus(make_bus, tmp_path: Path) -> None:
     for _, msg in sent:
         want[msg.TYPE] = want.get(msg.TYPE, 0) + 1
     frames = want.pop("RgbdFrame")
+    want["ErrorReport"] += 1  # the viewer's own report of the bad payload
 
     def all_shown() -> bool:
         return all(scene.logged.get(t, 0) >= n for t, n in want.items())
 
     assert wait_until(all_shown, 15), scene.logged
+    time.sleep(0.3)  # nothing more comes: no message is shown twice
     viewer.stop()
     rec.disconnect()
     assert scene.logged["ErrorReport"] == 2  # the sent one and the viewer's own report

@@ -26,7 +26,9 @@ from services.session.shots import arm_speed
 
 log = logging.getLogger("services.session.controller")
 
-LOST_SERVICE_S = 6.0
+# a router restart under supervisord, with every client reconnecting, outlasted 6 s on a
+# slow 2-core machine (the client-mode restart test failed at 6 s and passes at 15 s)
+LOST_SERVICE_S = 15.0
 ARM_QUIET_S = 2.0  # an execution still waits this long after the arm was last seen moving
 BUSY_RETRY_S = 0.2  # a request refused as busy is sent again after this
 INBOX_SIZE = 64  # results nobody took (other clients' sessions, replays) are forgotten
