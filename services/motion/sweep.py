@@ -30,7 +30,14 @@ import numpy as np
 from scipy.interpolate import CubicSpline
 from scipy.spatial.transform import Rotation
 
-from services.motion.trajectory import Limits, Trajectory, TrajectoryError, segment_profile
+from services.motion.trajectory import (
+    Limits,
+    Profile,
+    Trajectory,
+    TrajectoryError,
+    sample_profile,
+    segment_profile,
+)
 
 # The spline's peak derivatives are taken on this many samples per waypoint interval.
 SAMPLES_PER_INTERVAL = 16
@@ -102,26 +109,23 @@ class SweepTrajectory:
     waypoints: np.ndarray  # (N, 7)
     target_indices: np.ndarray  # (N,) the target at each waypoint (-1: a via pose)
     spline: CubicSpline
-    phases: tuple[np.ndarray, ...]  # ruckig's s(t): durations, jerks, s, ds, dds
-    bounds: np.ndarray  # (v_s, a_s, j_s)
+    profile: Profile  # ruckig's s(t), one segment
     limits: Limits
 
     @property
+    def bounds(self) -> np.ndarray:
+        """(v_s, a_s, j_s) s(t) was timed under."""
+        return self.profile.bounds[0]
+
+    @property
     def duration_s(self) -> float:
-        return float(self.phases[0].sum())
+        return float(self.profile.t[0].sum())
 
     cycle_time_s = duration_s
 
     def _s(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        durations, jerks, s0, v0, a0 = self.phases
-        ends = np.cumsum(durations)
-        t = np.clip(t, 0.0, ends[-1])
-        k = np.minimum(np.searchsorted(ends, t, side="right"), 6)
-        dt = t - (ends[k] - durations[k])
-        s = s0[k] + dt * (v0[k] + dt * (a0[k] / 2 + dt * jerks[k] / 6))
-        ds = v0[k] + dt * (a0[k] + dt * jerks[k] / 2)
-        done = t >= ends[-1]
-        return np.where(done, 1.0, np.clip(s, 0.0, 1.0)), np.where(done, 0.0, ds)
+        s, ds, _ = sample_profile(self.profile, np.zeros(len(t), dtype=int), t)
+        return np.clip(s, 0.0, 1.0), ds
 
     def sample(self, t: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
         s, ds = self._s(np.atleast_1d(np.asarray(t, dtype=float)))
@@ -159,9 +163,10 @@ def sweep_trajectory(waypoints: np.ndarray, target_indices: np.ndarray, limits: 
     # segment_profile times a line dq under joint limits; a unit "joint" with the bounds
     # as its limits makes it time s itself
     unit = Limits(np.full(7, bounds[0]), np.full(7, bounds[1]), np.full(7, bounds[2]))
-    durations, jerks, s, ds, dds, _ = segment_profile(np.ones(7), unit)
+    phases = segment_profile(np.ones(7), unit)[:5]
+    profile = Profile(*(np.array([row]) for row in phases), bounds=np.array([bounds]))
     return SweepTrajectory(np.asarray(waypoints, dtype=float), np.asarray(target_indices),
-                           spline, (durations, jerks, s, ds, dds), bounds, limits)
+                           spline, profile, limits)
 
 
 @dataclass(frozen=True)

@@ -107,7 +107,7 @@ class Trajectory:
             q = np.repeat(self.waypoints[:1], len(t), axis=0)
             return q, np.zeros_like(q), np.zeros_like(q)
         k = np.clip(np.searchsorted(self.starts, t, side="right") - 1, 0, len(self.starts) - 1)
-        s, ds, dds = _sample_profile(self.profile, k, t - self.starts[k])
+        s, ds, dds = sample_profile(self.profile, k, t - self.starts[k])
         q0, q1 = self.waypoints[k], self.waypoints[k + 1]
         dq = q1 - q0
         # at a segment's end the waypoint itself: q0 + 1.0 * (q1 - q0) can miss it by an ulp
@@ -129,7 +129,7 @@ class Trajectory:
         return int(np.searchsorted(arrivals, t + 1e-9, side="right"))
 
 
-def _sample_profile(profile: Profile, k: np.ndarray, tau: np.ndarray
+def sample_profile(profile: Profile, k: np.ndarray, tau: np.ndarray
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """s, ds/dt, d2s/dt2 of segments k at times tau into them (clamped to [0, duration])."""
     ends = np.cumsum(profile.t[k], axis=1)  # (N, 7)
