@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
-from common.camera import CAMERA_MODELS
+from common.camera import CAMERA_MODELS, DISTORTION_MODELS
 
 if typing.TYPE_CHECKING:
     from _typeshed import DataclassInstance
@@ -156,12 +156,21 @@ class CameraConfig:
                                    "robot.camera_mount; frames are still posed with "
                                    "robot.camera_mount, as a real camera's are (a camera to "
                                    "calibrate); empty: robot.camera_mount")
+    sim_distortion_model: str = param("none", choices=DISTORTION_MODELS,
+                                      doc="the simulated lens' distortion, as librealsense "
+                                      "names it; its frames carry it as a device's do")
+    sim_distortion: list[float] = param([], doc="k1 k2 p1 p2 k3 of sim_distortion_model")
     noise: NoiseConfig = field(default_factory=NoiseConfig)
 
     def __post_init__(self) -> None:
         if len(self.sim_mount) not in (0, 6):
             raise ConfigError(f"camera.sim_mount: expected none or 6 numbers [x, y, z, roll, "
                               f"pitch, yaw], got {len(self.sim_mount)}")
+        want = 0 if self.sim_distortion_model == "none" else 5
+        if len(self.sim_distortion) != want:
+            raise ConfigError(f"camera.sim_distortion: expected {want} coefficients for "
+                              f"sim_distortion_model {self.sim_distortion_model}, got "
+                              f"{len(self.sim_distortion)}")
 
 
 @dataclass

@@ -6,6 +6,8 @@ import numpy as np
 import numpy.typing as npt
 from scipy.spatial.transform import Rotation
 
+from common.camera import undistort
+
 
 def pose7_to_matrix(pose: np.ndarray) -> np.ndarray:
     """(…, 7) x y z qx qy qz qw -> (…, 4, 4)."""
@@ -75,12 +77,16 @@ def angle_between_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 # against the services' own threads (measured 5x slower on two cores).
 
 
-def camera_rays(K: np.ndarray, width: int, height: int) -> np.ndarray:
-    """(H*W, 3) float32 ray directions in the camera frame with z = 1 (row-major pixels)."""
+def camera_rays(K: np.ndarray, width: int, height: int, distortion_model: str = "none",
+                distortion: np.ndarray | None = None) -> np.ndarray:
+    """(H*W, 3) float32 ray directions in the camera frame with z = 1 (row-major pixels),
+    through the lens distortion (`common.camera.undistort`) when it has one."""
     v, u = np.mgrid[0:height, 0:width]
+    x, y = undistort((u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], distortion_model,
+                     distortion)
     dirs = np.empty((height * width, 3), dtype=np.float32)
-    dirs[:, 0] = ((u - K[0, 2]) / K[0, 0]).ravel()
-    dirs[:, 1] = ((v - K[1, 2]) / K[1, 1]).ravel()
+    dirs[:, 0] = x.ravel()
+    dirs[:, 1] = y.ravel()
     dirs[:, 2] = 1.0
     return dirs
 

@@ -26,6 +26,8 @@ from typing import Any, ClassVar, Self
 import msgpack
 import numpy as np
 
+from common.camera import check_distortion
+
 Scalar = str | int | float | bool | None
 Params = dict[str, Any]  # values: JSON-like (scalars, lists, maps with string keys)
 
@@ -386,6 +388,10 @@ def _check_images(msg: Any) -> None:  # a message with depth and colour images (
         raise msg.error("color", f"shape {msg.color.shape} is not height x width x 3")
     if msg.depth_scale <= 0:
         raise msg.error("depth_scale", "must be positive")
+    try:
+        check_distortion(msg.distortion_model, msg.distortion)
+    except ValueError as exc:
+        raise msg.error("distortion", str(exc)) from None
 
 
 def _check_deadline(msg: Any) -> None:  # a message with a deadline_s field
@@ -398,7 +404,7 @@ class RgbdFrame(Message):
     """One aligned colour + depth frame of a camera, with its pose in the world."""
 
     TYPE = "RgbdFrame"
-    VERSION = 2  # 2: exposure_us
+    VERSION = 3  # 2: exposure_us; 3: distortion_model, distortion
     OLDEST_VERSION = 1
     camera_id: str
     seq: int
@@ -414,6 +420,10 @@ class RgbdFrame(Message):
     # the frames it merged; empty from the camera.
     request_id: str = ""
     exposure_us: float | None = None  # the colour exposure, where the device reports it
+    # The lens distortion of the stream depth is aligned to, as librealsense names it
+    # (common.camera.DISTORTION_MODELS), and its k1 k2 p1 p2 k3; none: a pinhole K.
+    distortion_model: str = "none"
+    distortion: np.ndarray | None = array("float64", 5, optional=True)
 
     def validate(self) -> None:
         _check_images(self)
@@ -774,6 +784,7 @@ class Shot(Message):
     the normal, `mm_per_px` a pixel's footprint on the surface there (along the tilt)."""
 
     TYPE = "Shot"
+    VERSION = 2  # 2: distortion_model, distortion
     stamp: float = field(default_factory=now)
     request_id: str
     session_id: str
@@ -797,6 +808,8 @@ class Shot(Message):
     incidence_deg: float
     mm_per_px: float
     exposure_us: float | None = None  # where the device reports it
+    distortion_model: str = "none"  # the frame's (RgbdFrame)
+    distortion: np.ndarray | None = array("float64", 5, optional=True)
 
     def validate(self) -> None:
         _check_images(self)

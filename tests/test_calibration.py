@@ -33,18 +33,29 @@ TRUE_T[:3, 3] += [0.003, 0.004, 0.0]
 TRUE_MOUNT = list(matrix_mount(TRUE_T))
 
 
-def test_the_simulated_camera_prints_the_board_where_it_lies():
+LENS = ["camera.sim_distortion_model=inverse_brown_conrady",
+        "camera.sim_distortion=[0.12, -0.21, 0.0015, -0.0009, 0.08]"]
+
+
+@pytest.mark.parametrize("lens", [[], LENS], ids=["pinhole", "distorted"])
+def test_the_simulated_camera_prints_the_board_where_it_lies(lens: list[str]):
     scene = load_scene("calibration")
     (board,) = scene.boards()
-    camera = SimulatedCamera(scene, CONFIG.camera)
+    camera = SimulatedCamera(scene, load_config(overrides=lens, env={}).camera)
+    # off the optical axis, where a lens distorts the board's corners the most
     T_world_camera = view_poses(board_centre(board), 1, 0.4)[0]
+    T_world_camera[:3, 3] -= T_world_camera[:3, :3] @ np.array([0.08, 0.06, 0.0])
     frame = camera.render_at(T_world_camera)
-    view = detect_board(frame.color, board.board, frame.K)
+    view = detect_board(frame.color, board.board, frame.K, frame.distortion_model,
+                        frame.distortion)
     assert view is not None and len(view.corner_ids) == 24  # every inner corner of 7 x 5
     assert view.reprojection_px < 0.2
     truth = np.linalg.inv(T_world_camera) @ board.T_world_board
     position_mm, rotation_deg = mount_error(truth, view.T_camera_board)
     assert position_mm < 1.0 and rotation_deg < 0.3, (position_mm, rotation_deg)
+    if lens:  # the same corners taken for a pinhole's are not where the board lies
+        pinhole = detect_board(frame.color, board.board, frame.K)
+        assert pinhole is not None and pinhole.reprojection_px > 2 * view.reprojection_px
 
 
 def test_ax_xb_recovers_a_known_mount_from_exact_poses():

@@ -148,3 +148,13 @@ def test_user_start_pose_added(tmp_path: Path):
             "joints = [0, -0.7, 0, -2.3, 0, 1.5, 0.7]\n")
     cfg = load_config(_write(tmp_path, text), env={})
     assert "mine" in cfg.start_poses and len(cfg.start_poses) == 13
+
+
+def test_a_lens_distortion_needs_its_five_coefficients():
+    with pytest.raises(ConfigError, match="camera.sim_distortion: expected 5"):
+        load_config(overrides=["camera.sim_distortion_model=brown_conrady"], env={})
+    with pytest.raises(ConfigError, match="camera.sim_distortion_model"):
+        load_config(overrides=["camera.sim_distortion_model=fisheye"], env={})
+    lens = load_config(overrides=["camera.sim_distortion_model=brown_conrady",
+                                  "camera.sim_distortion=[0.1, 0, 0, 0, 0]"], env={})
+    assert lens.camera.sim_distortion == [0.1, 0, 0, 0, 0]

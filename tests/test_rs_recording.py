@@ -167,3 +167,75 @@ def test_a_played_frame_is_posed_by_the_joints_at_its_stamp(tmp_path: Path):
     # a recording's timestamps are from when it was recorded: stamped on arrival
     assert asked == [frame.stamp] and before <= frame.stamp <= time.time()
     np.testing.assert_allclose(frame.T_world_camera, PandaModel().fk(q + 0.1, CAMERA_FRAME))
+
+
+LENS = ["camera.sim_distortion_model=inverse_brown_conrady",
+        "camera.sim_distortion=[0.12, -0.21, 0.0015, -0.0009, 0.08]"]
+
+
+def test_a_recording_keeps_the_lens_distortion_of_its_frames(tmp_path: Path):
+    config = load_config(overrides=[*SMALL, *LENS], env={})
+    frames, q = _frames(config, 2)
+    path = tmp_path / "lens.db3"
+    write_recording(path, frames, config.camera.fps)
+    camera = RealSenseCamera(config.camera, bag_file=path)
+    try:
+        frame = camera.render(q)
+    finally:
+        camera.close()
+    assert frame.distortion_model == "inverse_brown_conrady"
+    np.testing.assert_allclose(frame.distortion, frames[0].distortion, rtol=1e-6)  # float32
+
+
+@pytest.mark.parametrize("model", ["brown_conrady", "inverse_brown_conrady"])
+def test_pixels_deproject_and_project_as_librealsense_does(model: str):
+    from common.camera import distort, undistort
+
+    rs = pytest.importorskip("pyrealsense2")
+    coeffs = np.array([0.12, -0.21, 0.0015, -0.0009, 0.08])
+    intr = rs.intrinsics()
+    intr.width, intr.height, intr.fx, intr.fy, intr.ppx, intr.ppy = 640, 480, 615, 612, 321, 238
+    intr.model, intr.coeffs = getattr(rs.distortion, model), list(coeffs)
+    pixels = np.random.default_rng(0).uniform([0, 0], [639, 479], (100, 2))
+    rays = np.array([rs.rs2_deproject_pixel_to_point(intr, list(p), 1.0) for p in pixels])
+    x, y = undistort((pixels[:, 0] - 321) / 615, (pixels[:, 1] - 238) / 612, model, coeffs)
+    np.testing.assert_allclose(np.stack([x, y], 1), rays[:, :2], atol=1e-6)
+    back = np.array([rs.rs2_project_point_to_pixel(intr, list(r)) for r in rays])
+    u, v = distort(rays[:, 0], rays[:, 1], model, coeffs)
+    np.testing.assert_allclose(np.stack([615 * u + 321, 612 * v + 238], 1), back, atol=1e-3)
+    np.testing.assert_allclose(back, pixels, atol=1e-3)  # and back to the pixel
+
+
+def test_a_distorted_lens_gives_the_true_surface_only_when_its_distortion_is_applied():
+    import open3d as o3d
+
+    from services.sampler.stages import depth_to_points
+
+    config = load_config(overrides=[*LENS, "camera.noise.enabled=false"], env={})
+    scene = load_scene("sphere")
+    camera = SimulatedCamera(scene, config.camera)
+    # the sphere near the image's corner, where the lens bends rays the most
+    T = camera.camera_pose(np.array(config.start_poses[scene.start_pose].joints))
+    T[:3, 3] -= T[:3, :3] @ np.array([0.15, 0.10, 0.0])
+    frame = camera.render_at(T)
+    assert frame.distortion_model == "inverse_brown_conrady"
+    surface = o3d.t.geometry.RaycastingScene()
+    surface.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(scene.object_mesh()))
+
+    def centre_error_mm(model: str, coeffs: np.ndarray | None) -> float:
+        """How far the centre of a sphere fitted to the sphere's points lies from the true
+        one: a lens ignored moves points sideways, along the surface as much as off it."""
+        cloud = depth_to_points(frame.depth, frame.K, frame.depth_scale, frame.T_world_camera,
+                                1.0, distortion_model=model, distortion=coeffs)
+        d = surface.compute_distance(o3d.core.Tensor(cloud.points)).numpy()
+        p = cloud.points[d < 0.03].astype(float)  # the sphere's, not the ground's
+        # |p|^2 = 2 c . p + (r^2 - |c|^2): linear in c and the constant
+        A = np.column_stack([2.0 * p, np.ones(len(p))])
+        centre = np.linalg.lstsq(A, (p * p).sum(axis=1), rcond=None)[0][:3]
+        return 1e3 * float(np.linalg.norm(centre - truth))
+
+    truth = np.asarray(scene.object_mesh().get_axis_aligned_bounding_box().get_center())
+    applied = centre_error_mm(frame.distortion_model, frame.distortion)
+    ignored = centre_error_mm("none", None)
+    assert applied < 1.0
+    assert ignored > 3 * applied

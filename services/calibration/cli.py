@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from common.camera import check_distortion
 from common.charuco import BoardError, BoardSpec
 from common.cli import UsageError, command
 from common.config import Config, add_config_args, config_from_args
@@ -113,13 +114,16 @@ def plan_views(config: Config, scene: Scene, centre: np.ndarray, views: int,
     return T_views[ik.reachable], ik.q[ik.reachable]
 
 
-def solve(name: str, board: BoardSpec, frames: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
-          planned: int) -> Calibration:
-    """The mount from frames (joints q, RGB image, K) of the board."""
+Frame = tuple[np.ndarray, np.ndarray, np.ndarray, str, np.ndarray | None]
+
+
+def solve(name: str, board: BoardSpec, frames: list[Frame], planned: int) -> Calibration:
+    """The mount from frames (joints q, RGB image, K, distortion model and coefficients)
+    of the board."""
     hand = PandaModel()
     T_base_hand, seen = [], []
-    for q, rgb, K in frames:
-        view: BoardView | None = detect_board(rgb, board, K)
+    for q, rgb, K, distortion_model, distortion in frames:
+        view: BoardView | None = detect_board(rgb, board, K, distortion_model, distortion)
         if view is not None:
             T_base_hand.append(hand.fk(q, HAND_FRAME))
             seen.append(view.T_camera_board)
@@ -155,12 +159,13 @@ def calibrate(config: Config, scene: Scene, views: int, distance_m: float,
     frames = []
     for q in q_views:
         frame = camera.render(q)
-        frames.append((q, frame.color, frame.K))
+        frames.append((q, frame.color, frame.K, frame.distortion_model, frame.distortion))
     return solve(name, board, frames, views)
 
 
-def read_shots(directory: Path) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """(q, RGB image, K) of every shot in an inspection folder (docs/shots.md)."""
+def read_shots(directory: Path) -> list[Frame]:
+    """(q, RGB image, K, distortion model and coefficients) of every shot in an
+    inspection folder (docs/shots.md)."""
     from PIL import Image
 
     shots = directory / "shots" if (directory / "shots").is_dir() else directory
@@ -177,6 +182,10 @@ def read_shots(directory: Path) -> list[tuple[np.ndarray, np.ndarray, np.ndarray
         try:
             q = np.array(entry["q"], dtype=float)
             K = np.array(entry["K"], dtype=float)
+            # a folder written before shots named their lens: a pinhole
+            model = str(entry.get("distortion_model", "none"))
+            coeffs = entry.get("distortion")
+            coeffs = None if coeffs is None else np.array(coeffs, dtype=float)
             with Image.open(shots / entry["color"]) as image:
                 rgb = np.asarray(image.convert("RGB"))
         except KeyError as exc:
@@ -186,7 +195,11 @@ def read_shots(directory: Path) -> list[tuple[np.ndarray, np.ndarray, np.ndarray
         if q.shape != (7,) or K.shape != (3, 3):
             raise CalibrationError(f"{where}: q {q.shape} and K {K.shape}, expected (7,) "
                                    f"and (3, 3)")
-        frames.append((q, rgb, K))
+        try:
+            check_distortion(model, coeffs)
+        except ValueError as exc:
+            raise CalibrationError(f"{where}: {exc}") from None
+        frames.append((q, rgb, K, model, coeffs))
     return frames
 
 

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from common.camera import undistort
 from common.charuco import BoardSpec, cv2_module, make_board
 from common.geometry import transform
 
@@ -81,9 +82,12 @@ def view_poses(T_world_board_centre: np.ndarray, n: int, distance_m: float,
 
 
 def detect_board(rgb: np.ndarray, board: BoardSpec, K: np.ndarray,
-                 dist: np.ndarray | None = None) -> BoardView | None:
+                 distortion_model: str = "none",
+                 distortion: np.ndarray | None = None) -> BoardView | None:
     """The board's ChArUco corners in an RGB image and its pose in the camera frame
-    (planar PnP, refined by Levenberg-Marquardt); None with fewer than MIN_CORNERS."""
+    (planar PnP, refined by Levenberg-Marquardt); None with fewer than MIN_CORNERS.
+    The corners are undistorted first as librealsense deprojects (OpenCV has no inverse
+    Brown-Conrady model), so the pose is fitted on a pinhole K."""
     cv2 = cv2_module()
     cv_board = make_board(board)
     grey = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2GRAY)
@@ -91,7 +95,13 @@ def detect_board(rgb: np.ndarray, board: BoardSpec, K: np.ndarray,
     if ids is None or len(ids) < MIN_CORNERS:
         return None
     object_points, image_points = cv_board.matchImagePoints(corners, ids)
-    dist = np.zeros(5) if dist is None else dist
+    if distortion_model != "none":
+        pixels = image_points.reshape(-1, 2).astype(float)
+        x, y = undistort((pixels[:, 0] - K[0, 2]) / K[0, 0], (pixels[:, 1] - K[1, 2]) / K[1, 1],
+                         distortion_model, distortion)
+        image_points = np.stack([K[0, 0] * x + K[0, 2], K[1, 1] * y + K[1, 2]],
+                                axis=1).reshape(-1, 1, 2).astype(np.float32)
+    dist = np.zeros(5)
     ok, rvec, tvec = cv2.solvePnP(object_points, image_points, K, dist,
                                   flags=cv2.SOLVEPNP_IPPE)
     if not ok:

@@ -44,6 +44,21 @@ def import_pyrealsense2() -> Any:
     return rs
 
 
+def lens_of(intrinsics: Any, rs: Any) -> tuple[str, np.ndarray | None]:
+    """The distortion model and coefficients of a stream's intrinsics, or a RealSenseError
+    for a model surfpath does not apply (a D400's colour stream has inverse Brown-Conrady
+    or Brown-Conrady)."""
+    names = {rs.distortion.none: "none", rs.distortion.brown_conrady: "brown_conrady",
+             rs.distortion.inverse_brown_conrady: "inverse_brown_conrady"}
+    name = names.get(intrinsics.model)
+    if name is None:
+        raise RealSenseError(f"the colour stream's distortion model {intrinsics.model} is "
+                             f"not one surfpath applies ({', '.join(names.values())})")
+    if name == "none":
+        return name, None
+    return name, np.array(intrinsics.coeffs, dtype=float)
+
+
 def list_devices() -> list[dict[str, str]]:
     """Name, serial number and firmware of every connected RealSense device."""
     rs = import_pyrealsense2()
@@ -118,6 +133,7 @@ class RealSenseCamera:
         self.align = None if _aligned(depth, color) else rs.align(rs.stream.color)
         self.width, self.height = intr.width, intr.height
         self.K = np.array([[intr.fx, 0.0, intr.ppx], [0.0, intr.fy, intr.ppy], [0, 0, 1.0]])
+        self.distortion_model, self.distortion = lens_of(intr, rs)
         self.model_name = profile.get_device().get_info(rs.camera_info.name)
 
     def info(self) -> CameraInfo:
@@ -155,7 +171,8 @@ class RealSenseCamera:
                          stamp=stamp, width=self.width,
                          height=self.height, K=self.K, depth=depth,
                          depth_scale=float(self.depth_scale), color=color, T_world_camera=T,
-                         exposure_us=exposure)
+                         exposure_us=exposure, distortion_model=self.distortion_model,
+                         distortion=self.distortion)
 
     def close(self) -> None:
         self.pipeline.stop()

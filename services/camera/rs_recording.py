@@ -39,8 +39,9 @@ def _intrinsics(rs: Any, frame: RgbdFrame) -> Any:
     intr.width, intr.height = frame.width, frame.height
     intr.fx, intr.fy, intr.ppx, intr.ppy = (float(K[0, 0]), float(K[1, 1]), float(K[0, 2]),
                                             float(K[1, 2]))
-    intr.model = rs.distortion.none  # the simulated colour camera has none
-    intr.coeffs = [0.0] * 5
+    intr.model = getattr(rs.distortion, frame.distortion_model)
+    intr.coeffs = ([0.0] * 5 if frame.distortion is None
+                   else [float(c) for c in frame.distortion])
     return intr
 
 
@@ -110,11 +111,18 @@ def write_recording(path: str | Path, frames: Iterable[RgbdFrame], fps: float) -
     return count
 
 
+def lens(frame: RgbdFrame) -> tuple[str, tuple[float, ...]]:
+    """A frame's distortion model and coefficients, comparable."""
+    coeffs = () if frame.distortion is None else tuple(float(c) for c in frame.distortion)
+    return frame.distortion_model, coeffs
+
+
 def _same_format(first: RgbdFrame, rest: Iterator[RgbdFrame]) -> Iterator[RgbdFrame]:
     yield first
     for frame in rest:
         if (frame.width, frame.height) != (first.width, first.height) or not (
-                frame.K == first.K).all() or frame.depth_scale != first.depth_scale:
+                frame.K == first.K).all() or frame.depth_scale != first.depth_scale or (
+                lens(frame) != lens(first)):
             raise RealSenseError(f"frame {frame.seq} differs in size, intrinsics or depth "
                                  f"scale from frame {first.seq}: one recording holds one format")
         yield frame

@@ -89,14 +89,19 @@ class SimulatedCamera:
         self.noise = NoiseModel(noise_config(camera, scene.noise), self.width, self.height,
                                 float(self.K[0, 0]))
         self.stats = RenderStats()
-        self._dirs = camera_rays(self.K, self.width, self.height)
+        # a distorted lens: each pixel's ray bends as the frame's distortion says
+        self.distortion_model = camera.sim_distortion_model
+        self.distortion = (np.array(camera.sim_distortion, dtype=float)
+                           if camera.sim_distortion else None)
+        lens = (self.distortion_model, self.distortion)
+        self._dirs = camera_rays(self.K, self.width, self.height, *lens)
         self._dir_norm = np.linalg.norm(self._dirs, axis=1)
         self.adaptive = adaptive
         # Adaptive casting: rays on every 2nd pixel of a padded grid; the pixels between
         # are cast only where the corner samples do not lie on one plane of one geometry.
         self._gh, self._gw = self.height // 2 + 1, self.width // 2 + 1
         self._ph, self._pw = 2 * self._gh - 1, 2 * self._gw - 1
-        padded = camera_rays(self.K, self._pw, self._ph).reshape(self._ph, self._pw, 3)
+        padded = camera_rays(self.K, self._pw, self._ph, *lens).reshape(self._ph, self._pw, 3)
         self._padded_dirs = padded.reshape(-1, 3)
         self._grid_dirs = np.ascontiguousarray(padded[0::2, 0::2])
         self._grid_norm = np.linalg.norm(self._grid_dirs, axis=2)
@@ -122,8 +127,14 @@ class SimulatedCamera:
         self._lut_lit = (np.minimum(shaded * 1.6 + 0.15, 1.0) * 255.0).astype(np.uint8)
         self._lut[self._background_id] = BACKGROUND
         self._lut_lit[self._background_id] = BACKGROUND
-        half_h = math.atan(self.width / 2 / self.K[0, 0])
-        half_v = math.atan(self.height / 2 / self.K[1, 1])
+        # the view's half angles from its outermost rays (a distorted lens bends them)
+        half_h = math.atan(float(np.abs(self._dirs[:, 0]).max()) + 0.5 / self.K[0, 0])
+        half_v = math.atan(float(np.abs(self._dirs[:, 1]).max()) + 0.5 / self.K[1, 1])
+        # how far the lens moves a pixel from where a pinhole would put its ray
+        v, u = np.divmod(np.arange(self.width * self.height), self.width)
+        self._lens_margin_px = int(math.ceil(max(
+            float(np.abs(self.K[0, 0] * self._dirs[:, 0] + self.K[0, 2] - u).max()),
+            float(np.abs(self.K[1, 1] * self._dirs[:, 1] + self.K[1, 2] - v).max()))))
         # frustum side planes as unit normals (camera frame): outside when n . p > 0
         self._planes = np.array([[math.cos(half_h), 0, -math.sin(half_h)],
                                  [-math.cos(half_h), 0, -math.sin(half_h)],
@@ -239,7 +250,8 @@ class SimulatedCamera:
                                  links_cast=links_cast, noise=report)
         return RgbdFrame(camera_id=c.camera_id, seq=seq, stamp=stamp, width=self.width,
                          height=self.height, K=self.K, depth=depth, depth_scale=DEPTH_SCALE,
-                         color=color, T_world_camera=T)
+                         color=color, T_world_camera=T,
+                         distortion_model=self.distortion_model, distortion=self.distortion)
 
     def _cast_exact(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """One ray per pixel: depth, cos of incidence and geometry id (flat arrays)."""
@@ -375,8 +387,9 @@ class SimulatedCamera:
             if lo <= -math.pi / 2 or hi >= math.pi / 2:
                 bounds.append((0, size))
                 continue
-            bounds.append((max(0, int(math.floor(f * math.tan(lo) + c))),
-                           min(size, int(math.ceil(f * math.tan(hi) + c)) + 1)))
+            margin = self._lens_margin_px
+            bounds.append((max(0, int(math.floor(f * math.tan(lo) + c)) - margin),
+                           min(size, int(math.ceil(f * math.tan(hi) + c)) + 1 + margin)))
         (u0, u1), (v0, v1) = bounds
         if u0 >= u1 or v0 >= v1:
             return full[:0]

@@ -36,7 +36,8 @@ def _depth_to_points(s: FrameState) -> None:
     f, p = s.frame, s.params
     s.cloud = depth_to_points(f.depth, f.K, f.depth_scale, f.T_world_camera,
                               p.depth_trunc + p.manual_offset, flying_jump_m=flying_jump(p),
-                              color=f.color)
+                              color=f.color, distortion_model=f.distortion_model,
+                              distortion=f.distortion)
 
 
 def _crop(s: FrameState) -> None:
@@ -98,7 +99,8 @@ def merge_samples(frames: list[RgbdFrame], clouds: list[FrameCloud], params: Pip
             mean.cloud = depth_to_points(
                 temporal_mean([frames[i].depth for i in kept]), f.K, f.depth_scale,
                 f.T_world_camera, params.depth_trunc + params.manual_offset,
-                flying_jump_m=flying_jump(params), color=f.color)
+                flying_jump_m=flying_jump(params), color=f.color,
+                distortion_model=f.distortion_model, distortion=f.distortion)
             _crop(mean)
             points, colors = mean.cloud.points, mean.cloud.colors
         else:

@@ -85,10 +85,12 @@ def flying_pixel_mask(depth_m: np.ndarray, jump_m: float) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=8)
-def _rays(K_bytes: bytes, shape: tuple[int, int]) -> np.ndarray:
+def _rays(K_bytes: bytes, shape: tuple[int, int], distortion_model: str = "none",
+          distortion: tuple[float, ...] | None = None) -> np.ndarray:
     """Per-pixel ray directions with unit z in the camera frame, (H * W, 3) float32."""
     K = np.frombuffer(K_bytes, dtype=np.float64).reshape(3, 3)
-    rays = camera_rays(K, shape[1], shape[0])
+    rays = camera_rays(K, shape[1], shape[0], distortion_model,
+                       None if distortion is None else np.array(distortion))
     rays.flags.writeable = False
     return rays
 
@@ -96,8 +98,10 @@ def _rays(K_bytes: bytes, shape: tuple[int, int]) -> np.ndarray:
 def depth_to_points(depth: np.ndarray, K: np.ndarray, depth_scale: float,
                     T_world_camera: np.ndarray, depth_trunc: float,
                     flying_jump_m: float | None = None,
-                    color: np.ndarray | None = None) -> FrameCloud:
-    """Back-project a uint16 depth image (0: no return) into world-frame points.
+                    color: np.ndarray | None = None, distortion_model: str = "none",
+                    distortion: np.ndarray | None = None) -> FrameCloud:
+    """Back-project a uint16 depth image (0: no return) into world-frame points, each
+    pixel along its ray through the lens distortion (`common.camera.undistort`).
 
     Depths beyond `depth_trunc` metres are dropped, as are flying pixels when
     `flying_jump_m` is given. Vectorised over the whole image.
@@ -117,7 +121,9 @@ def depth_to_points(depth: np.ndarray, K: np.ndarray, depth_scale: float,
         valid &= ~flying
     idx = np.flatnonzero(valid)
     zv = z.ravel()[idx]
-    cam = _rays(K.tobytes(), depth.shape)[idx]
+    coeffs = None if distortion is None else tuple(float(c) for c in distortion)
+    cam = _rays(np.ascontiguousarray(K, dtype=np.float64).tobytes(), depth.shape,
+                distortion_model, coeffs)[idx]
     cam *= zv[:, None]
     points = rigid_transform(T_world_camera, cam)
     colors = (color.reshape(-1, 3)[idx] if color is not None

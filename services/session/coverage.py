@@ -28,6 +28,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from common import messages as m
+from common.camera import distort
 from common.config import InspectionConfig
 from services.evaluation.score import CameraModel, in_image, within_limits
 
@@ -47,11 +48,14 @@ class ShotDepth:
     height: int
     depth_m: np.ndarray  # (ceil(height / stride), ceil(width / stride)) float32
     stride: int
+    distortion_model: str = "none"  # the shot's lens (common.camera.distort)
+    distortion: np.ndarray | None = None
 
     @classmethod
     def of(cls, shot: m.Shot, stride: int = DEPTH_STRIDE) -> ShotDepth:
         depth = shot.depth[::stride, ::stride].astype(np.float32) * np.float32(shot.depth_scale)
-        return cls(shot.T_world_camera, shot.K, shot.width, shot.height, depth, stride)
+        return cls(shot.T_world_camera, shot.K, shot.width, shot.height, depth, stride,
+                   shot.distortion_model, shot.distortion)
 
 
 def inspected_by_shot(points: np.ndarray, normals: np.ndarray, shot: ShotDepth,
@@ -74,9 +78,11 @@ def seen_by_shot(points: np.ndarray, normals: np.ndarray, shot: ShotDepth, z_off
     idx = np.flatnonzero(ok)
     if len(idx) == 0:
         return ok, through
-    x, y, z = local[idx, 0], local[idx, 1], local[idx, 2]
-    row = np.rint((shot.K[1, 1] * y / z + shot.K[1, 2]) / shot.stride).astype(np.int64)
-    col = np.rint((shot.K[0, 0] * x / z + shot.K[0, 2]) / shot.stride).astype(np.int64)
+    z = local[idx, 2]
+    x, y = distort(local[idx, 0] / z, local[idx, 1] / z, shot.distortion_model,
+                   shot.distortion)
+    row = np.rint((shot.K[1, 1] * y + shot.K[1, 2]) / shot.stride).astype(np.int64)
+    col = np.rint((shot.K[0, 0] * x + shot.K[0, 2]) / shot.stride).astype(np.int64)
     # any depth pixel within the patch's own half size (a voxel centroid at the object's
     # silhouette projects onto the background behind it, its surface a few pixels away)
     reach = np.floor(0.5 * tolerance_m * shot.K[0, 0] / (z * shot.stride)).astype(np.int64)

@@ -92,7 +92,8 @@ def make_shot(frame: m.RgbdFrame, *, session_id: str, target: int, profile_id: i
         depth_scale=frame.depth_scale, color=frame.color,
         T_world_camera_planned=T_world_camera_planned, T_world_camera=T_world_camera,
         q=q, surface_point=surface_point, normal=normal, standoff_m=standoff,
-        incidence_deg=incidence, mm_per_px=mm_per_px, exposure_us=frame.exposure_us)
+        incidence_deg=incidence, mm_per_px=mm_per_px, exposure_us=frame.exposure_us,
+        distortion_model=frame.distortion_model, distortion=frame.distortion)
 
 
 def depth_millimetres(depth: np.ndarray, depth_scale: float) -> np.ndarray:
@@ -109,7 +110,8 @@ def shot_entry(shot: m.Shot, color_file: str, depth_file: str) -> dict[str, Any]
         "target": shot.target, "profile": shot.profile_id, "attempt": shot.attempt,
         "color": color_file, "depth": depth_file, "stamp": shot.stamp, "seq": shot.seq,
         "camera_id": shot.camera_id, "width": shot.width, "height": shot.height,
-        "K": shot.K.tolist(),
+        "K": shot.K.tolist(), "distortion_model": shot.distortion_model,
+        "distortion": None if shot.distortion is None else shot.distortion.tolist(),
         "T_world_camera_planned": shot.T_world_camera_planned.tolist(),
         "T_world_camera": shot.T_world_camera.tolist(), "q": shot.q.tolist(),
         "surface_point": shot.surface_point.tolist(), "normal": shot.normal.tolist(),
