@@ -93,6 +93,15 @@ def test_a_board_out_of_view_fails_naming_it(capsys):
     assert "board 'board'" in err and "detected in 0 of" in err, err
 
 
+def test_a_recording_that_is_none_or_holds_no_shots_fails_naming_it(tmp_path, capsys):
+    bogus = tmp_path / "notes.mcap"
+    bogus.write_text("not a recording")
+    assert hand_eye_main(["--recording", str(bogus)]) == 2
+    assert "is not an MCAP file" in capsys.readouterr().err
+    assert hand_eye_main(["--recording", str(tmp_path / "gone.mcap")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+
+
 def test_a_shots_folder_without_its_images_fails_naming_the_shot(tmp_path, capsys):
     assert hand_eye_main(["--shots", str(tmp_path)]) == 2
     assert "no shots/index.json" in capsys.readouterr().err
@@ -125,8 +134,8 @@ def test_through_the_services_the_replayed_views_calibrate_the_camera(stack_fact
     # default. The views go out as a path, the session replays it with a shot at each.
     views = tmp_path / "views.npz"
     assert hand_eye_main(["--write-path", str(views), "--views", "12"]) == 0
-    _, bus = stack_factory("calibration", {"SURFPATH__CAMERA__SIM_MOUNT": repr(TRUE_MOUNT),
-                                           "SURFPATH__MOTION__SIM_SPEED": "10"})
+    stack, bus = stack_factory("calibration", {"SURFPATH__CAMERA__SIM_MOUNT": repr(TRUE_MOUNT),
+                                               "SURFPATH__MOTION__SIM_SPEED": "10"})
     final = run_session(bus, "replay", {"yes": True, "execute": True, "path": str(views),
                                         "offset": [0.0, 0.0, 0.0]}, timeout=60, echo=lambda s: None)
     bus.close()  # an open session keeps pytest from exiting
@@ -140,3 +149,10 @@ def test_through_the_services_the_replayed_views_calibrate_the_camera(stack_fact
     measured = load_config(out, env={}).robot.camera_mount
     position_mm, rotation_deg = mount_error(mount_matrix(measured), TRUE_T)
     assert position_mm < 1.0 and rotation_deg < 0.2, (position_mm, rotation_deg)
+    # the same shots as the recorder wrote them: the same mount
+    stack.stop()  # the recorder closes its file
+    (recording,) = (tmp_path / "rec").glob("*.mcap")
+    code = hand_eye_main(["--recording", str(recording), "--out", str(out)])
+    assert code == 0, capsys.readouterr().err
+    recorded = load_config(out, env={}).robot.camera_mount
+    np.testing.assert_allclose(recorded, measured, atol=1e-9)

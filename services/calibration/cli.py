@@ -2,7 +2,7 @@
 
     surfpath calibrate hand-eye [--scene calibration] [--views N] [--distance M]
                                 [--board-at X,Y,Z] [--out FILE.toml] [--config FILE]
-                                [--write-path FILE.npz | --shots DIR]
+                                [--write-path FILE.npz | --shots DIR | --recording FILE]
 
 Poses the camera around the ChArUco board at N views (`handeye.view_poses`, each checked
 with IK and collisions against the scene; unreachable ones are left out), takes a colour
@@ -19,8 +19,9 @@ Two ways to take the views:
 - through the services, on whatever arm and camera they drive (tried on the simulated
   ones only): `--write-path FILE` saves the views as a path, `surfpath inspect --replay
   FILE` executes it and takes a shot at every view (docs/shots.md), and `--shots DIR`
-  calibrates from the inspection folder's images, intrinsics and settled joints.
-The board's geometry is the scene's (`--scene`). Reading an MCAP recording is not done.
+  calibrates from the inspection folder's images, intrinsics and settled joints, or
+  `--recording FILE.mcap` from the same shots as the recorder wrote them.
+The board's geometry is the scene's (`--scene`).
 """
 
 from __future__ import annotations
@@ -203,6 +204,30 @@ def read_shots(directory: Path) -> list[Frame]:
     return frames
 
 
+def read_recording(path: Path) -> list[Frame]:
+    """(q, RGB image, K, distortion model and coefficients) of every Shot in an MCAP
+    recording (the recorder's), in the order recorded."""
+    from common.messages import MessageError, Shot
+    from services.recorder.replay import RecordingError, RecordingReader
+
+    try:
+        reader = RecordingReader(path)
+        frames = []
+        for recorded in reader:
+            if recorded.message_type != Shot.TYPE:
+                continue
+            try:
+                shot = Shot.decode(recorded.payload)
+            except MessageError as exc:
+                raise CalibrationError(f"{path}: a recorded shot does not decode: {exc}") from None
+            frames.append((shot.q, shot.color, shot.K, shot.distortion_model, shot.distortion))
+    except (FileNotFoundError, RecordingError) as exc:
+        raise CalibrationError(str(exc)) from None
+    if not frames:
+        raise CalibrationError(f"{path}: no shots recorded (record a replayed --write-path)")
+    return frames
+
+
 def write_views_path(path: Path, scene: Scene, T_views: np.ndarray, q_views: np.ndarray,
                      distance_m: float) -> Path:
     """The views as a saved path, for `surfpath inspect --replay` on the services."""
@@ -246,6 +271,9 @@ def hand_eye_main(argv: list[str] | None) -> int:
     source.add_argument("--shots", type=Path, metavar="DIR",
                           help="calibrate from the shots of an inspection folder (a "
                                "replayed --write-path) instead of the simulated arm")
+    source.add_argument("--recording", type=Path, metavar="FILE.mcap",
+                          help="calibrate from the shots in the recorder's MCAP file of such "
+                               "a session")
     add_config_args(parser)
     args = parser.parse_args(argv)
     if not 3 <= args.views <= 200:
@@ -267,6 +295,10 @@ def hand_eye_main(argv: list[str] | None) -> int:
         name, _, board = scene_board(scene)
         frames = read_shots(args.shots)
         result = solve(name, board, frames, len(frames))
+    elif args.recording is not None:
+        name, _, board = scene_board(scene)
+        frames = read_recording(args.recording)
+        result = solve(name, board, frames, len(frames))
     else:
         result = calibrate(config, scene, args.views, args.distance, centre)
     print(f"views: {result.views} saw the board of {result.reachable} reachable "
@@ -284,7 +316,7 @@ def hand_eye_main(argv: list[str] | None) -> int:
           "roll pitch yaw (rad)")
     moved = mount_error(mount_matrix(config.robot.camera_mount), result.T_hand_camera)
     print(f"from the configured mount: {moved[0]:.3f} mm, {moved[1]:.4f} deg")
-    if config.camera.sim_mount and args.shots is None:
+    if config.camera.sim_mount and args.shots is None and args.recording is None:
         off = mount_error(mount_matrix(config.camera.sim_mount), result.T_hand_camera)
         print(f"from the simulated camera's true mount (camera.sim_mount): {off[0]:.3f} mm, "
               f"{off[1]:.4f} deg")
