@@ -14,6 +14,7 @@ from common.config import load_config
 from common.geometry import transform
 from common.robot import DEFAULT_CAMERA_MOUNT, matrix_mount, mount_matrix
 from common.scene import load_scene
+from conftest import ROOT
 from services.calibration.cli import board_centre, hand_eye_main
 from services.calibration.handeye import (
     detect_board,
@@ -100,6 +101,9 @@ def test_a_recording_that_is_none_or_holds_no_shots_fails_naming_it(tmp_path, ca
     assert "is not an MCAP file" in capsys.readouterr().err
     assert hand_eye_main(["--recording", str(tmp_path / "gone.mcap")]) == 2
     assert "does not exist" in capsys.readouterr().err
+    no_shots = ROOT / "tests" / "data" / "perception_default_320x240.mcap"  # frames only
+    assert hand_eye_main(["--recording", str(no_shots)]) == 2
+    assert "no shots recorded" in capsys.readouterr().err
 
 
 def test_a_shots_folder_without_its_images_fails_naming_the_shot(tmp_path, capsys):

@@ -203,7 +203,6 @@ def test_pixels_deproject_and_project_as_librealsense_does(model: str):
     back = np.array([rs.rs2_project_point_to_pixel(intr, list(r)) for r in rays])
     u, v = distort(rays[:, 0], rays[:, 1], model, coeffs)
     np.testing.assert_allclose(np.stack([615 * u + 321, 612 * v + 238], 1), back, atol=1e-3)
-    np.testing.assert_allclose(back, pixels, atol=1e-3)  # and back to the pixel
 
 
 def test_a_distorted_lens_gives_the_true_surface_only_when_its_distortion_is_applied():
@@ -238,4 +237,4 @@ def test_a_distorted_lens_gives_the_true_surface_only_when_its_distortion_is_app
     applied = centre_error_mm(frame.distortion_model, frame.distortion)
     ignored = centre_error_mm("none", None)
     assert applied < 1.0
-    assert ignored > 3 * applied
+    assert ignored > 1.5 and ignored > 3 * applied

@@ -296,6 +296,31 @@ def test_a_patch_at_the_silhouette_counts_when_its_surface_is_within_half_a_patc
     assert seen.tolist() == [True, True, False]  # on it; 3 mm off; 8 mm off (> 5 mm)
 
 
+@pytest.mark.parametrize("k1", [0.12, -0.12], ids=["pincushion", "barrel"])
+def test_a_patch_counts_where_the_lens_puts_it_in_the_image(k1: float):
+    """Through a distorted lens the image's edge is not where a pinhole puts it: a patch
+    counts when the lens shows it, whichever way the lens bends."""
+    from common.camera import distort
+
+    w, h = 640, 480
+    K = camera_K(w, h)
+    depth = np.full((h // 4, w // 4), STANDOFF, np.float32)  # a floor facing the camera
+    coeffs = np.array([k1, 0.0, 0.0, 0.0, 0.0])
+    lens = ShotDepth(looking_down_at(0.0, 0.0), K, w, h, depth, 4, "brown_conrady", coeffs)
+    pinhole = ShotDepth(looking_down_at(0.0, 0.0), K, w, h, depth, 4)
+    # patches along the image's x axis, out to beyond its edge by a pinhole and a lens
+    x = np.linspace(0.0, 1.4 * (w / 2) * STANDOFF / K[0, 0], 400)
+    points = np.column_stack([x, np.zeros_like(x), np.zeros_like(x)])
+    up = np.tile([0.0, 0.0, 1.0], (len(x), 1))
+    criteria = InspectionConfig(max_incidence_deg=89.0)
+    u = K[0, 0] * distort(x / STANDOFF, np.zeros_like(x), "brown_conrady", coeffs)[0] + K[0, 2]
+    shown = np.abs(u - (w - 1) / 2.0) <= w / 2.0
+    seen = inspected_by_shot(points, up, lens, STANDOFF, criteria, 0.01)
+    assert seen.tolist() == shown.tolist()
+    # the edge moves by about 10 px: some 9 of the patches 0.45 mm apart
+    assert (seen != inspected_by_shot(points, up, pinhole, STANDOFF, criteria, 0.01)).sum() > 5
+
+
 def test_a_patch_the_shots_see_through_is_no_surface_and_no_gap():
     """A capture's flying pixels at an object's edge make voxels in mid-air: a shot that
     looks at one sees the surface beyond it, so it is left out of the share and the gaps

@@ -2,7 +2,8 @@
 
     surfpath calibrate hand-eye [--scene calibration] [--views N] [--distance M]
                                 [--board-at X,Y,Z] [--out FILE.toml] [--config FILE]
-                                [--write-path FILE.npz | --shots DIR | --recording FILE]
+                                [--write-path FILE.npz | --shots DIR
+                                 | --recording FILE [--session ID]]
 
 Poses the camera around the ChArUco board at N views (`handeye.view_poses`, each checked
 with IK and collisions against the scene; unreachable ones are left out), takes a colour
@@ -204,15 +205,17 @@ def read_shots(directory: Path) -> list[Frame]:
     return frames
 
 
-def read_recording(path: Path) -> list[Frame]:
-    """(q, RGB image, K, distortion model and coefficients) of every Shot in an MCAP
-    recording (the recorder's), in the order recorded."""
+def read_recording(path: Path, session: str | None = None) -> list[Frame]:
+    """(q, RGB image, K, distortion model and coefficients) of every Shot of one session
+    in an MCAP recording (the recorder's), in the order recorded: the only session's, or
+    `session`'s; several sessions (views of a board moved between them) fail, naming
+    them."""
     from common.messages import MessageError, Shot
     from services.recorder.replay import RecordingError, RecordingReader
 
+    sessions: dict[str, list[Frame]] = {}
     try:
         reader = RecordingReader(path)
-        frames = []
         for recorded in reader:
             if recorded.message_type != Shot.TYPE:
                 continue
@@ -220,12 +223,25 @@ def read_recording(path: Path) -> list[Frame]:
                 shot = Shot.decode(recorded.payload)
             except MessageError as exc:
                 raise CalibrationError(f"{path}: a recorded shot does not decode: {exc}") from None
-            frames.append((shot.q, shot.color, shot.K, shot.distortion_model, shot.distortion))
+            sessions.setdefault(shot.session_id, []).append(
+                (shot.q, shot.color, shot.K, shot.distortion_model, shot.distortion))
     except (FileNotFoundError, RecordingError) as exc:
         raise CalibrationError(str(exc)) from None
-    if not frames:
+    if reader.truncated:
+        print(f"warning: {path} is truncated ({reader.truncation_reason}): read its shots up "
+              "to its last complete chunk", file=sys.stderr)
+    if not sessions:
         raise CalibrationError(f"{path}: no shots recorded (record a replayed --write-path)")
-    return frames
+    listed = ", ".join(f"{s} ({len(f)} shots)" for s, f in sessions.items())
+    if session is not None:
+        if session not in sessions:
+            raise CalibrationError(f"{path}: no shots of session {session!r} (sessions: "
+                                   f"{listed})")
+        return sessions[session]
+    if len(sessions) > 1:
+        raise CalibrationError(f"{path} holds the shots of {len(sessions)} sessions: {listed}; "
+                               "name one with --session")
+    return next(iter(sessions.values()))
 
 
 def write_views_path(path: Path, scene: Scene, T_views: np.ndarray, q_views: np.ndarray,
@@ -274,8 +290,13 @@ def hand_eye_main(argv: list[str] | None) -> int:
     source.add_argument("--recording", type=Path, metavar="FILE.mcap",
                           help="calibrate from the shots in the recorder's MCAP file of such "
                                "a session")
+    parser.add_argument("--session", metavar="ID",
+                        help="with --recording: the session whose shots to use, when the "
+                             "file holds several")
     add_config_args(parser)
     args = parser.parse_args(argv)
+    if args.session is not None and args.recording is None:
+        raise UsageError("--session names a session of a --recording")
     if not 3 <= args.views <= 200:
         raise UsageError(f"--views: {args.views} is not within 3..200")
     config = config_from_args(args)
@@ -297,7 +318,7 @@ def hand_eye_main(argv: list[str] | None) -> int:
         result = solve(name, board, frames, len(frames))
     elif args.recording is not None:
         name, _, board = scene_board(scene)
-        frames = read_recording(args.recording)
+        frames = read_recording(args.recording, args.session)
         result = solve(name, board, frames, len(frames))
     else:
         result = calibrate(config, scene, args.views, args.distance, centre)

@@ -44,6 +44,8 @@ def write_frame(frame: RgbdFrame, out: Path, index: int) -> list[Path]:
         "camera_id": frame.camera_id, "seq": frame.seq, "stamp": frame.stamp,
         "width": frame.width, "height": frame.height, "K": frame.K.tolist(),
         "depth_scale": frame.depth_scale, "T_world_camera": frame.T_world_camera.tolist(),
+        "distortion_model": frame.distortion_model,
+        "distortion": None if frame.distortion is None else frame.distortion.tolist(),
     }, indent=2))
     return [depth, color, meta]
 

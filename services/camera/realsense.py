@@ -74,10 +74,11 @@ def list_devices() -> list[dict[str, str]]:
 
 
 def _aligned(depth: Any, color: Any) -> bool:
-    """Depth already in the colour camera: the same intrinsics, identity extrinsics."""
+    """Depth already in the colour camera: the same intrinsics and lens, identity
+    extrinsics."""
     d, c = depth.get_intrinsics(), color.get_intrinsics()
-    same = (d.width, d.height, d.fx, d.fy, d.ppx, d.ppy) == (c.width, c.height, c.fx, c.fy,
-                                                             c.ppx, c.ppy)
+    same = (d.width, d.height, d.fx, d.fy, d.ppx, d.ppy, d.model, list(d.coeffs)) == (
+        c.width, c.height, c.fx, c.fy, c.ppx, c.ppy, c.model, list(c.coeffs))
     extrinsics = depth.get_extrinsics_to(color)
     return same and np.allclose(extrinsics.rotation, np.eye(3).ravel()) and np.allclose(
         extrinsics.translation, 0.0)

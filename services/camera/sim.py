@@ -132,7 +132,8 @@ class SimulatedCamera:
         half_v = math.atan(float(np.abs(self._dirs[:, 1]).max()) + 0.5 / self.K[1, 1])
         # how far the lens moves a pixel from where a pinhole would put its ray
         v, u = np.divmod(np.arange(self.width * self.height), self.width)
-        self._lens_margin_px = int(math.ceil(max(
+        # (a pinhole's: float32 rays, 1e-5 px, not a pixel)
+        self._lens_margin_px = int(math.ceil(-1e-3 + max(
             float(np.abs(self.K[0, 0] * self._dirs[:, 0] + self.K[0, 2] - u).max()),
             float(np.abs(self.K[1, 1] * self._dirs[:, 1] + self.K[1, 2] - v).max()))))
         # frustum side planes as unit normals (camera frame): outside when n . p > 0

@@ -35,6 +35,7 @@ from services.evaluation.score import CameraModel, in_image, within_limits
 DEPTH_STRIDE = 4  # a shot's depth kept every 4th pixel: 0.4 mm x 4 at the 0.25 m standoff
 NEIGHBOUR_FACTOR = 1.5  # patches closer than this many spacings belong to the same gap
 MAX_REACH_PX = 3  # the depth pixels (of the subsampled image) searched around a patch
+LENS_MARGIN = 0.2  # of the image: how far beyond it a pinhole may put a point a lens shows
 
 
 @dataclass(frozen=True)
@@ -72,7 +73,11 @@ def seen_by_shot(points: np.ndarray, normals: np.ndarray, shot: ShotDepth, z_off
     within the limits, every depth around the patch's pixel lies beyond it, so the
     camera saw free space where the patch should be."""
     camera = CameraModel(shot.K, shot.width, shot.height)
-    inside, local = in_image(shot.T_world_camera, points, camera, criteria.image_fraction)
+    lens = shot.distortion_model != "none"
+    # through a lens, a point in the image may project beyond it by a pinhole: a wider
+    # first pass, then the test on where the lens really puts it
+    inside, local = in_image(shot.T_world_camera, points, camera,
+                             criteria.image_fraction + (LENS_MARGIN if lens else 0.0))
     ok = inside & within_limits(shot.T_world_camera, points, normals, z_offset, criteria)
     through = np.zeros(len(points), dtype=bool)
     idx = np.flatnonzero(ok)
@@ -81,8 +86,16 @@ def seen_by_shot(points: np.ndarray, normals: np.ndarray, shot: ShotDepth, z_off
     z = local[idx, 2]
     x, y = distort(local[idx, 0] / z, local[idx, 1] / z, shot.distortion_model,
                    shot.distortion)
-    row = np.rint((shot.K[1, 1] * y + shot.K[1, 2]) / shot.stride).astype(np.int64)
-    col = np.rint((shot.K[0, 0] * x + shot.K[0, 2]) / shot.stride).astype(np.int64)
+    u, v = shot.K[0, 0] * x + shot.K[0, 2], shot.K[1, 1] * y + shot.K[1, 2]
+    if lens:
+        half_u = criteria.image_fraction * shot.width / 2.0
+        half_v = criteria.image_fraction * shot.height / 2.0
+        framed = ((np.abs(u - (shot.width - 1) / 2.0) <= half_u)
+                  & (np.abs(v - (shot.height - 1) / 2.0) <= half_v))
+        ok[idx[~framed]] = False
+        idx, z, u, v = idx[framed], z[framed], u[framed], v[framed]
+    row = np.rint(v / shot.stride).astype(np.int64)
+    col = np.rint(u / shot.stride).astype(np.int64)
     # any depth pixel within the patch's own half size (a voxel centroid at the object's
     # silhouette projects onto the background behind it, its surface a few pixels away)
     reach = np.floor(0.5 * tolerance_m * shot.K[0, 0] / (z * shot.stride)).astype(np.int64)

@@ -230,12 +230,17 @@ def depth_image(msg: m.RgbdFrame) -> fm.RawImage:
                        data=depth.tobytes())
 
 
-def calibration(camera_id: str, K: np.ndarray, width: int, height: int,
-                time_s: float) -> fm.CameraCalibration:
-    """A pinhole without distortion (frames are rectified; depth is aligned to colour)."""
+def calibration(camera_id: str, K: np.ndarray, width: int, height: int, time_s: float,
+                distortion_model: str = "none",
+                distortion: np.ndarray | None = None) -> fm.CameraCalibration:
+    """The camera's K (depth is aligned to colour) and its lens: a Brown-Conrady lens as
+    plumb_bob, OpenCV's same model; an inverse Brown-Conrady lens (librealsense's) has no
+    Foxglove model and goes as a pinhole."""
     P = np.hstack([K, np.zeros((3, 1))])
+    D = ([float(c) for c in distortion] if distortion_model == "brown_conrady"
+         and distortion is not None else [0.0] * 5)
     return fm.CameraCalibration(timestamp=stamp(time_s), frame_id=camera_id, width=width,
-                                height=height, distortion_model="plumb_bob", D=[0.0] * 5,
+                                height=height, distortion_model="plumb_bob", D=D,
                                 K=[float(v) for v in K.ravel()],
                                 R=[float(v) for v in np.eye(3).ravel()],
                                 P=[float(v) for v in P.ravel()])
@@ -290,7 +295,8 @@ def shot_outputs(msg: m.Shot) -> list[tuple[str, Any]]:
                 frame_transform(WORLD_FRAME, SHOT_FRAME, msg.T_world_camera, msg.stamp)])),
             ("/shot/color", image),
             ("/shot/calibration", calibration(SHOT_FRAME, msg.K, msg.width, msg.height,
-                                              msg.stamp)),
+                                              msg.stamp, msg.distortion_model,
+                                              msg.distortion)),
             ("/log/shots", text_log(msg.stamp, fm.LogLevel.Debug, "shots", shot_text(msg)))]
 
 
@@ -471,7 +477,8 @@ class FoxgloveScene:
         return [(TF_TOPIC, camera_transform(msg)), (f"{base}/color", color_image(msg)),
                 (f"{base}/depth", depth_image(msg)),
                 (f"{base}/calibration",
-                 calibration(msg.camera_id, msg.K, msg.width, msg.height, msg.stamp))]
+                 calibration(msg.camera_id, msg.K, msg.width, msg.height, msg.stamp,
+                             msg.distortion_model, msg.distortion))]
 
     def _camera_info(self, key: str, msg: m.CameraInfo, time_s: float) -> list[Output]:
         return [("/log/camera", camera_info_log(msg))]
