@@ -194,3 +194,33 @@ def test_a_motion_sent_before_the_motion_service_is_up_runs_when_it_comes_up(mak
         for service in services:
             service.stop()
             service.bus.close()
+
+
+def test_the_arm_is_settled_by_its_positions_not_a_stale_reported_velocity(make_bus):
+    """franky-sim's FR3 reports joint 7 at 0.077 rad/s while it stands still: the settle
+    check reads the speed off the positions over the last 50 ms, so that arm settles, and
+    one whose positions move does not, whatever velocity it reports."""
+    import numpy as np
+
+    from services.session.requests import Inbox
+
+    inbox = Inbox(make_bus("session"))
+    arm = make_bus("motion").publisher(make_bus("motion-keys").keys.joint_state, m.JointState)
+    names = [f"panda_joint{i}" for i in range(1, 8)]
+
+    def publish(positions, velocity: float, stamps) -> None:
+        for q, t in zip(positions, stamps):
+            arm.put(m.JointState(stamp=t, seq=0, names=names, position=q,
+                                 velocity=np.full(7, velocity), moving=False))
+            time.sleep(0.01)
+
+    assert wait_until(lambda: arm.has_subscribers, 5.0)
+    now = time.time()
+    still = [np.zeros(7)] * 15
+    publish(still, 0.077, now + 0.01 * np.arange(15))
+    state, why = inbox.settled(0.01, 1.0)
+    assert state is not None, why
+    moving = [np.full(7, 0.001 * k) for k in range(15)]  # 0.1 rad/s, reported as 0
+    publish(moving, 0.0, now + 1.0 + 0.01 * np.arange(15))
+    state, why = inbox.settled(0.01, 0.2)
+    assert state is None and "0.100 rad/s over its positions" in why, why

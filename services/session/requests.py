@@ -12,12 +12,15 @@ process manager), and fails naming the service when no answer comes in time.
 
 from __future__ import annotations
 
+import collections
 import logging
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
+
+import numpy as np
 
 from common import messages as m
 from common.bus import Bus
@@ -31,6 +34,7 @@ log = logging.getLogger("services.session.controller")
 LOST_SERVICE_S = 15.0
 ARM_QUIET_S = 2.0  # an execution still waits this long after the arm was last seen moving
 BUSY_RETRY_S = 0.2  # a request refused as busy is sent again after this
+SETTLE_WINDOW_S = 0.05  # the settle check's speed: over at least this much of the positions
 INBOX_SIZE = 64  # results nobody took (other clients' sessions, replays) are forgotten
 
 
@@ -75,6 +79,10 @@ class Inbox:
         # When the arm was last seen moving: a real arm's execution takes as long as it takes.
         self.arm_moving_at = 0.0
         self.joint_state: m.JointState | None = None  # the newest, for the settle check
+        # (stamp, positions) of the last SETTLE_WINDOW_S and a little more: the settle
+        # check's speed, from positions (a reported velocity can be stale at rest:
+        # franky-sim's FR3 reports joint 7 at 0.077 rad/s while it stands still)
+        self._recent: collections.deque[tuple[float, np.ndarray]] = collections.deque()
         self.joint_history: list | None = None  # (stamp, q) while a sweep records them
         self._joint_cond = threading.Condition()
         self.bus.subscribe(k.joint_state, m.JointState, self._put_joint_state, stream=True)
@@ -87,24 +95,44 @@ class Inbox:
             history.append((msg.stamp, msg.position[:7].astype(float)))
         with self._joint_cond:
             self.joint_state = msg
+            recent = self._recent
+            recent.append((msg.stamp, msg.position.astype(float)))
+            while len(recent) > 2 and recent[1][0] <= msg.stamp - SETTLE_WINDOW_S:
+                recent.popleft()
             self._joint_cond.notify_all()
+
+    def measured_speed(self) -> float | None:
+        """The fastest joint's speed (rad/s) from the positions of the last
+        SETTLE_WINDOW_S; None until the joint states span that long."""
+        recent = self._recent
+        if len(recent) < 2 or recent[-1][0] - recent[0][0] < SETTLE_WINDOW_S:
+            return None
+        (t0, q0), (t1, q1) = recent[0], recent[-1]
+        return float(np.abs(q1 - q0).max() / (t1 - t0))
 
     def settled(self, max_speed: float, timeout: float) -> tuple[m.JointState | None, str]:
         """The newest joint state once the arm rests (not moving, no joint faster than
-        `max_speed`), or None and why not after `timeout`."""
+        `max_speed` over the last SETTLE_WINDOW_S of positions, or by the reported
+        velocity before the states span that long), or None and why not after
+        `timeout`."""
+
+        def speed(js: m.JointState) -> float:
+            measured = self.measured_speed()
+            return arm_speed(js) if measured is None else measured
 
         def rests() -> bool:
             js = self.joint_state
-            return js is not None and not js.moving and arm_speed(js) <= max_speed
+            return js is not None and not js.moving and speed(js) <= max_speed
 
         with self._joint_cond:
             if self._joint_cond.wait_for(rests, timeout):
                 return self.joint_state, ""
             js = self.joint_state
+            fastest = None if js is None else speed(js)
         if js is None:
             return None, f"no joint state within {timeout:.1f} s"
         return None, (f"the arm did not settle within {timeout:.1f} s (moving: {js.moving}, "
-                      f"fastest joint {arm_speed(js):.3f} rad/s)")
+                      f"fastest joint {fastest:.3f} rad/s over its positions)")
 
     def expect(self, session_id: str) -> None:
         """Keep the results of requests of this session (their ids start with its id)."""
