@@ -238,3 +238,23 @@ def test_a_distorted_lens_gives_the_true_surface_only_when_its_distortion_is_app
     ignored = centre_error_mm("none", None)
     assert applied < 1.0
     assert ignored > 1.5 and ignored > 3 * applied
+
+
+def test_a_lens_surfpath_cannot_apply_is_refused_naming_it():
+    from services.camera.realsense import lens_of
+
+    rs = pytest.importorskip("pyrealsense2")
+    intr = rs.intrinsics()
+    intr.model, intr.coeffs = rs.distortion.ftheta, [0.1, 0.0, 0.0, 0.0, 0.0]
+    with pytest.raises(RealSenseError, match="distortion model .*ftheta.* not one surfpath"):
+        lens_of(intr, rs)
+    intr.model = rs.distortion.inverse_brown_conrady
+    model, coeffs = lens_of(intr, rs)
+    assert model == "inverse_brown_conrady" and coeffs[0] == pytest.approx(0.1)
+    frame = dict(camera_id="d", seq=0, width=2, height=2, K=np.eye(3),
+                 depth=np.zeros((2, 2), np.uint16), depth_scale=1e-3,
+                 color=np.zeros((2, 2, 3), np.uint8), T_world_camera=np.eye(4))
+    with pytest.raises(m.MessageError, match="distortion.*'ftheta' is not one of"):
+        m.RgbdFrame(**frame, distortion_model="ftheta")
+    with pytest.raises(m.MessageError, match="needs 5 coefficients"):
+        m.RgbdFrame(**frame, distortion_model="brown_conrady")
