@@ -346,6 +346,20 @@ class ShotsConfig:
 
 
 @dataclass
+class SurveyConfig:
+    """The survey: after the first capture the camera visits a few views close to and
+    square to the object's surface, captures at each, and the profiles are cut from the
+    fused cloud (services/sampler/survey.py): the first view's grazing depth noise does not
+    tilt the targets."""
+
+    enabled: bool = param(True, doc="survey the object before profiling it")
+    standoff: float = param(0.3, lo=0.1, hi=2.0,
+                            doc="distance of the survey views from the surface (m)")
+    max_views: int = param(150, lo=1, hi=512,
+                           doc="survey no more views than this (the first in tour order)")
+
+
+@dataclass
 class StartPose:
     pose: list[float]  # x y z qx qy qz qw of the TCP in the base frame
     joints: list[float]  # panda_joint1..7 (rad)
@@ -407,6 +421,7 @@ class Config:
     admission: AdmissionConfig = field(default_factory=AdmissionConfig)
     inspection: InspectionConfig = field(default_factory=InspectionConfig)
     shots: ShotsConfig = field(default_factory=ShotsConfig)
+    survey: SurveyConfig = field(default_factory=SurveyConfig)
     start_poses: dict[str, StartPose] = field(default_factory=_start_poses)
 
     def __post_init__(self) -> None:

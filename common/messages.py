@@ -466,29 +466,45 @@ class JointState(Message):
 
 @dataclass(kw_only=True)
 class CaptureRequest(Message):
-    """Ask the sampler for one merged cloud from `samples` consecutive frames."""
+    """Ask the sampler for one merged cloud from `samples` consecutive frames.
+
+    `role` "capture": the cloud the profiler clusters; "view": a survey view's cloud, kept
+    by the sampler for a later fusion and not clustered; "fuse": no frames, the survey's
+    fused cloud of the captures named in `fuse` (the capture first, then its views)."""
 
     TYPE = "CaptureRequest"
-    VERSION = 2  # 2: deadline_s
+    VERSION = 3  # 2: deadline_s; 3: role, fuse
     OLDEST_VERSION = 1
+    ROLES: ClassVar[tuple[str, ...]] = ("capture", "view", "fuse")
     request_id: str
     samples: int
     camera_id: str = "d435"
     session_id: str = ""
     iteration: int = 0
     deadline_s: float = 0.0  # the sender waits this long from sending; 0: the session's
+    role: str = "capture"
+    fuse: list[str] = field(default_factory=list)  # role "fuse": request ids, capture first
 
     def validate(self) -> None:
         if self.samples < 1:
             raise self.error("samples", "must be at least 1")
         _check_deadline(self)
+        if self.role not in self.ROLES:
+            raise self.error("role", f"{self.role!r} is not one of {', '.join(self.ROLES)}")
+        if (self.role == "fuse") != bool(self.fuse):
+            raise self.error("fuse", "names the captures to fuse exactly when role is fuse")
 
 
 @dataclass(kw_only=True)
 class PointCloud(Message):
-    """A world-frame point cloud: the sampler's merged cloud or a pipeline stage's."""
+    """A world-frame point cloud: the sampler's merged cloud or a pipeline stage's.
+
+    `weights`: the depth returns each point stands for (a survey's fused cloud holds voxel
+    means); none: one each."""
 
     TYPE = "PointCloud"
+    VERSION = 2  # 2: weights
+    OLDEST_VERSION = 1
     stamp: float = field(default_factory=now)
     request_id: str
     frame_id: str = "world"
@@ -496,6 +512,7 @@ class PointCloud(Message):
     points: np.ndarray = array("float32", None, 3)
     normals: np.ndarray | None = array("float32", None, 3, optional=True)
     colors: np.ndarray | None = array("uint8", None, 3, optional=True)
+    weights: np.ndarray | None = array("float32", None, optional=True)
     viewpoint: np.ndarray = array("float64", 3)  # camera position the cloud was seen from
     view_axis: np.ndarray | None = array("float64", 3, optional=True)  # optical axis (world)
     sample_counts: list[int] = field(default_factory=list)
@@ -505,10 +522,12 @@ class PointCloud(Message):
     timings_ms: dict[str, float] = field(default_factory=dict)
 
     def validate(self) -> None:
-        for name in ("normals", "colors"):
+        for name in ("normals", "colors", "weights"):
             extra = getattr(self, name)
             if extra is not None and len(extra) != len(self.points):
                 raise self.error(name, f"{len(extra)} rows for {len(self.points)} points")
+        if self.weights is not None and not (self.weights > 0).all():
+            raise self.error("weights", "must be positive")
 
 
 @dataclass(kw_only=True)

@@ -126,7 +126,8 @@ def test_figures_count_only_what_the_robot_can_visit(tmp_path: Path):
                      "    pose: [0.7, 0.0, 0.05, 0, 0, 0]\n"
                      "ground: true\n"
                      "start_pose: down_high\n")
-    config = load_config(env={}, overrides=["pipeline.z_offset=0.6"])
+    # the figures' bookkeeping, on the first capture's plan (a survey moves its far end)
+    config = load_config(env={}, overrides=["pipeline.z_offset=0.6", "survey.enabled=false"])
     evaluator = Evaluator(load_scene(scene), config, "centre-y", 1)
     r = evaluator.run(0, 0)
     assert 0.0 < r.reachable_fraction < 1.0

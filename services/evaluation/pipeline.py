@@ -1,7 +1,8 @@
 """The whole inspection pipeline in one process, in simulation, scored against the truth.
 
-scene -> simulated frames at the start pose -> merged cloud (sampler) -> clusters and
-profiles (profiler) -> targets (Algorithm 2) -> IK and trajectory (motion) -> scores
+scene -> simulated frames at the start pose -> merged cloud (sampler) -> clusters
+(profiler) -> the survey (views, frames at each, fused with the capture; `[survey]`) ->
+clusters and profiles (profiler) -> targets (Algorithm 2) -> IK and trajectory (motion) -> scores
 (`score.score_path`). The stages are the services' own plain functions, called directly
 (no bus), so an evaluation measures the algorithms and not the transport.
 
@@ -21,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from common.config import Config
-from common.pipeline import Timings
+from common.pipeline import PerceptionError, Timings
 from common.robot import CAMERA_FRAME
 from common.scene import Scene, load_scene
 from services.camera.noise import NoiseModel
@@ -39,9 +40,10 @@ from services.motion.ik import IkSettings, IkSolver
 from services.motion.plan import plan_path
 from services.motion.sweep import BlurLimit, blur_capped_sweep, swept_cycle_s
 from services.motion.trajectory import Limits
-from services.profiler.pipeline import object_surface, process_cloud, profile
+from services.profiler.pipeline import ClusterResult, object_surface, process_cloud, profile
 from services.profiler.profiles import parse_mode
-from services.sampler.pipeline import frame_cloud, merge_samples
+from services.profiler.survey import SurveyCloud, clusters_on, fuse_survey
+from services.sampler.pipeline import Sample, frame_cloud, merge_samples
 from services.targets.generate import TargetParams
 from services.targets.views import make_targets
 
@@ -86,6 +88,7 @@ class RunResult:
     coverage_detail: Coverage  # the surface samples, which were inspected, which can be
     timings_ms: dict[str, float]
     strobe_lit_frames: int = 0
+    survey_views: int = 0  # views captured by the survey (0: none, or [survey] disabled)
 
     def summary(self) -> dict[str, Any]:
         arrays = ("normal_errors_deg", "standoff_errors_mm", "planned_normal_errors_deg",
@@ -158,6 +161,61 @@ class Evaluator:
             lit += int(self.camera.stats.noise.strobe_lit)
         return frames, lit
 
+    def survey_joints(self, merged: Sample, clusters: ClusterResult) -> np.ndarray:
+        """The joints of the survey's reachable views of the chosen object (the views
+        strategy at `survey.standoff`), in tour order, at most `survey.max_views`."""
+        params, cfg = self.config.pipeline, self.config.survey
+        profiles, _ = profile(clusters, self.mode, [], params)
+        if not profiles:
+            return np.zeros((0, 7))
+        views = make_targets(
+            np.concatenate([p.points for p in profiles]),
+            np.concatenate([p.normals for p in profiles]),
+            np.concatenate([np.full(len(p.points), i, np.int32) for i, p in enumerate(profiles)]),
+            dataclasses.replace(self.target_params, strategy="views", z_offset=cfg.standoff),
+            self.score_camera, self.config.inspection, merged.viewpoint,
+            self.config.motion.free_roll, object_surface(clusters, [], params))
+        if not len(views):
+            return np.zeros((0, 7))
+        planned = plan_path(self.solver, "eval-survey", views.camera_poses, self.q_start,
+                            self.limits, "camera", self.config.motion.free_roll,
+                            self.config.motion.unreachable_policy, 0.0, views.profile_ids)
+        return planned.ik.q[np.flatnonzero(planned.ik.reachable)[:cfg.max_views]]
+
+    def survey(self, merged: Sample, clusters: ClusterResult, stamp: float
+               ) -> tuple[ClusterResult, list[int], int]:
+        """The session's survey step (`[survey]`): s frames at each of `survey_joints`,
+        fused with the first capture and clustered again. Returns the fused clusters, the
+        object's clusters among them and the views captured (the arm then moves back to
+        the start pose: the path is planned from there)."""
+        params = self.config.pipeline
+        fps, timings = self.config.camera.fps, Timings()
+        seen = []
+        for n, q in enumerate(self.survey_joints(merged, clusters)):
+            frames = [self.camera.render(q, seq=k, stamp=stamp + n + k / fps)
+                      for k in range(self.samples)]
+            try:
+                view = merge_samples(frames, [frame_cloud(f, params, timings) for f in frames],
+                                     params, timings)
+            except PerceptionError:  # nothing there for this view: the capture's points stay
+                continue
+            seen.append(SurveyCloud.of(view.points, view.viewpoint, view.view_axis,
+                                       params.spacing))
+        if not seen:
+            return clusters, list(clusters.selected), 0
+        capture = SurveyCloud.of(merged.points, merged.viewpoint, merged.view_axis,
+                                 params.spacing)
+        points, weights, _ = fuse_survey(capture, seen, clusters.points, clusters.normals,
+                                         params.spacing, self.config.camera.noise)
+        fused = process_cloud(points, merged.viewpoint, merged.view_axis, params,
+                              weights=weights, visible=True)
+        first_object = clusters.points[np.isin(clusters.labels, clusters.selected)]
+        found = clusters_on(first_object, fused.points, fused.labels, params.eps)
+        if not found:
+            raise EvaluationError("the fused cloud has no cluster on the object chosen in "
+                                  f"the first capture ({len(fused.summary.ids)} clusters)")
+        return fused, found, len(seen)
+
     def _sweep(self, waypoints: np.ndarray, ids: np.ndarray):
         """The sweep the motion service would time through a profile's waypoints."""
         return blur_capped_sweep(waypoints, ids, self.limits,
@@ -175,9 +233,15 @@ class Evaluator:
         merged = merge_samples(frames, clouds, params, sampler_timings)
         t_sampled = time.perf_counter()
         clusters = process_cloud(merged.points, merged.viewpoint, merged.view_axis, params)
-        profiles, _ = profile(clusters, self.mode, [], params)
+        chosen, survey_views = list(clusters.selected), 0
+        t_survey = time.perf_counter()
+        if self.config.survey.enabled:
+            clusters, chosen, survey_views = self.survey(merged, clusters,
+                                                         frames[0].stamp + 1.0)
+        t_survey = time.perf_counter() - t_survey
+        profiles, _ = profile(clusters, self.mode, chosen, params)
         t2 = time.perf_counter()
-        object_points = int(np.isin(clusters.labels, clusters.selected).sum())
+        object_points = int(np.isin(clusters.labels, chosen).sum())
         if not profiles:
             raise EvaluationError(f"run {run}: no profile in mode {self.mode} "
                                   f"({object_points} object points)")
@@ -187,7 +251,7 @@ class Evaluator:
         targets = make_targets(points, normals, ids, self.target_params, self.score_camera,
                                self.config.inspection, merged.viewpoint,
                                self.config.motion.free_roll,
-                               object_surface(clusters, [], params))
+                               object_surface(clusters, chosen, params))
         t3 = time.perf_counter()
         reached = np.zeros((0, 4, 4))
         unreachable: list[dict[str, Any]] = []
@@ -214,7 +278,8 @@ class Evaluator:
             reachable, jump, cycle, jump_in_profile = 0.0, 0.0, 0.0, 0.0
             sweep_cycle = 0.0
         t4 = time.perf_counter()
-        timings = {"capture": 1e3 * (t1 - t0), "perception": 1e3 * (t2 - t1),
+        timings = {"capture": 1e3 * (t1 - t0), "perception": 1e3 * (t2 - t1 - t_survey),
+                   "survey": 1e3 * t_survey,
                    "targets": 1e3 * (t3 - t2), "ik": 1e3 * (t4 - t3),
                    "total": 1e3 * (t4 - t0)}
         # score_path's figures, from one scorer kept over the runs (the truth is fixed)
@@ -239,7 +304,7 @@ class Evaluator:
             planned_normal_errors_deg=planned_errors.normal_error_deg, unreachable=unreachable,
             planned_poses=as_transforms(targets.camera_poses), reached_poses=reached,
             coverage_detail=coverage,
-            timings_ms=timings, strobe_lit_frames=lit)
+            timings_ms=timings, strobe_lit_frames=lit, survey_views=survey_views)
 
 
 def evaluate(scene: str | Scene, config: Config, mode: str | None = None,

@@ -38,6 +38,8 @@ class CloudState:
     viewpoint: np.ndarray
     view_axis: np.ndarray
     params: PipelineConfig
+    weights: np.ndarray | None = None  # returns per point (a survey's voxel means); None: 1
+    visible: bool = False  # every point was seen by its source (a survey's fused cloud)
     counts: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     normals: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     labels: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
@@ -46,7 +48,8 @@ class CloudState:
 
 
 def _voxels(s: CloudState) -> None:
-    s.points, _, s.counts = stages.voxel_downsample(s.points, s.params.spacing)
+    s.points, _, s.counts = stages.voxel_downsample(s.points, s.params.spacing,
+                                                    weights=s.weights)
 
 
 def _support(s: CloudState) -> None:
@@ -66,6 +69,8 @@ def _support(s: CloudState) -> None:
 
 
 def _line_of_sight(s: CloudState) -> None:
+    if s.visible:  # a fused cloud's points were each tested from their own viewpoint
+        return
     visible = stages.line_of_sight(s.points, s.viewpoint, s.view_axis, s.params.spacing)
     s.points, s.counts = s.points[visible], s.counts[visible]
 
@@ -124,16 +129,20 @@ CLOUD_PIPELINE: Pipeline[CloudState] = Pipeline("profiler", (
 
 
 def process_cloud(points: np.ndarray, viewpoint: np.ndarray, view_axis: np.ndarray | None,
-                  params: PipelineConfig, hook: StageHook | None = None) -> ClusterResult:
-    """Merged cloud -> clean, voxelised cloud with normals, its clusters and the default pick."""
+                  params: PipelineConfig, hook: StageHook | None = None,
+                  weights: np.ndarray | None = None, visible: bool = False) -> ClusterResult:
+    """Merged cloud -> clean, voxelised cloud with normals, its clusters and the default pick
+    (`weights`: the returns each point stands for, see `stages.voxel_downsample`; `visible`:
+    the points are known to be visible, each from where it was seen: a survey's fused
+    cloud, whose points `viewpoint` may not see)."""
     timings = Timings()
     if len(points) == 0:
         raise PerceptionError("the cloud is empty")
     viewpoint = np.asarray(viewpoint, dtype=float)
     if view_axis is None:  # a cloud without its camera axis: look at the cloud's centroid
         view_axis = points.mean(axis=0) - viewpoint
-    state = CLOUD_PIPELINE.run(CloudState(points, viewpoint, np.asarray(view_axis), params),
-                               timings, hook)
+    state = CLOUD_PIPELINE.run(CloudState(points, viewpoint, np.asarray(view_axis), params,
+                                          weights, visible), timings, hook)
     assert state.summary is not None
     return ClusterResult(points=state.points, normals=state.normals, labels=state.labels,
                          summary=state.summary, selected=state.selected, viewpoint=viewpoint,

@@ -32,12 +32,17 @@ from common.pipeline import PerceptionError
 from common.service import release_freed_memory, service_main
 from services.profiler.pipeline import ClusterResult, object_surface, process_cloud, profile
 from services.profiler.profiles import ProfileError, parse_mode
+from services.profiler.survey import SurveyCloud, fuse_survey
 
 log = logging.getLogger("profiler")
 
 KEEP_REQUESTS = 16  # newest clusters kept, by request id ...
 KEEP_BYTES = 32 << 20  # ... and at most this much of their clouds (four of 10 frames)
 COMING_KEPT = 256  # captures on the way remembered (the newest)
+# Survey views kept for their fusion, as the sampler's voxel means (tens of kB each): a
+# survey of a large object takes a hundred; a flood of view captures keeps no more.
+VIEWS_KEPT = 512
+VIEWS_BYTES = 24 << 20
 # Parameters the cloud stages depend on: overriding one re-runs them on the stored cloud.
 CLOUD_PARAMETERS = ("spacing", "normal_radius", "normal_max_nn", "eps", "min_points",
                     "cluster_discard", "cluster_centered", "cluster_idx")
@@ -52,7 +57,8 @@ class Entry:
     @property
     def nbytes(self) -> int:
         c = self.cloud
-        return sum(a.nbytes for a in (c.points, c.normals, c.colors) if a is not None)
+        return sum(a.nbytes for a in (c.points, c.normals, c.colors, c.weights)
+                   if a is not None)
 
 
 class ProfilerService:
@@ -69,6 +75,8 @@ class ProfilerService:
         self._debug_pubs: dict[str, Publisher] = {}
         self._entries: collections.OrderedDict[str, Entry] = collections.OrderedDict()
         self._failed: collections.OrderedDict[str, None] = collections.OrderedDict()
+        self._views: collections.OrderedDict[str, SurveyCloud] = collections.OrderedDict()
+        self._fused_pub = bus.publisher(self.keys.cloud, PointCloud)
         self._cond = threading.Condition()
 
     def start(self) -> None:
@@ -92,6 +100,11 @@ class ProfilerService:
     # -- captures on the way
 
     def _on_capture(self, request: CaptureRequest) -> None:
+        if request.role == "view":  # a survey view's cloud is fused, not clustered
+            return
+        if request.role == "fuse":
+            self._fuse(request)
+            return
         deadline = time.monotonic() + (request.deadline_s or self.config.session.step_timeout_s)
         with self._cond:
             if request.request_id in self._entries:
@@ -138,26 +151,93 @@ class ProfilerService:
     # -- clouds -> clusters
 
     def _on_cloud(self, cloud: PointCloud) -> None:
-        if cloud.label != "merged":
-            return
+        if cloud.label == "survey_view":
+            self._keep_view(cloud)
+        elif cloud.label == "merged":
+            self._clustered(cloud)
+
+    def _clustered(self, cloud: PointCloud) -> None:
+        """Cluster a merged or fused cloud and answer who waits for it."""
         try:
             entry = self.cluster(cloud, self.config.pipeline)
         except PerceptionError as exc:
-            with self._cond:
-                self._failed[cloud.request_id] = None
-                while len(self._failed) > KEEP_REQUESTS:
-                    self._failed.popitem(last=False)
-            self.bus.report_error(self.keys.cloud, str(exc), cloud.request_id)
+            self._fail(cloud.request_id, self.keys.cloud, str(exc))
         else:
             self._store(entry)
-        finally:
             self._arrived(cloud.request_id)
+        finally:
             release_freed_memory()
+
+    def _fail(self, request_id: str, key: str, reason: str) -> None:
+        with self._cond:
+            self._failed[request_id] = None
+            while len(self._failed) > KEEP_REQUESTS:
+                self._failed.popitem(last=False)
+        self.bus.report_error(key, reason, request_id)
+        self._arrived(request_id)
+
+    # -- surveys
+
+    def _keep_view(self, cloud: PointCloud) -> None:
+        view = SurveyCloud(cloud.points, np.ones(len(cloud.points), np.float32)
+                           if cloud.weights is None else cloud.weights, cloud.viewpoint,
+                           cloud.view_axis if cloud.view_axis is not None
+                           else cloud.points.mean(axis=0) - cloud.viewpoint)
+        with self._cond:
+            self._views[cloud.request_id] = view
+            self._views.move_to_end(cloud.request_id)
+            while len(self._views) > VIEWS_KEPT or (
+                    len(self._views) > 1
+                    and sum(v.nbytes for v in self._views.values()) > VIEWS_BYTES):
+                self._views.popitem(last=False)
+
+    def _fuse(self, request: CaptureRequest) -> None:
+        """A survey's fused cloud (`services.profiler.survey`): the capture `fuse[0]` with
+        its surface replaced, cube by cube, by the least noisy of the views `fuse[1:]`;
+        published (label "fused") and clustered under the request's id."""
+        rid = request.request_id
+        if len(request.fuse) > VIEWS_KEPT + 1:
+            self.admission.refuse(rid, "too_large", f"{len(request.fuse)} captures to fuse; "
+                                  f"at most {VIEWS_KEPT + 1}")
+            return
+        t0 = time.perf_counter()
+        first, view_ids = request.fuse[0], request.fuse[1:]
+        with self._cond:
+            entry = self._entries.get(first)
+            views = [self._views.get(v) for v in view_ids]
+        missing = [v for v, view in zip(view_ids, views, strict=True) if view is None]
+        if entry is None or missing:
+            lost = ([f"the clusters of capture {first!r}"] if entry is None else []) + \
+                [f"view {v!r}" for v in missing[:5]] + \
+                ([f"{len(missing) - 5} more views"] if len(missing) > 5 else [])
+            self._fail(rid, self.keys.capture, f"cannot fuse {rid!r}: the profiler does not "
+                       f"hold {', '.join(lost)}")
+            return
+        params = entry.params
+        base = entry.cloud
+        capture = SurveyCloud.of(base.points, base.viewpoint, base.view_axis
+                                 if base.view_axis is not None else entry.result.view_axis,
+                                 params.spacing, base.weights)
+        points, weights, origin = fuse_survey(
+            capture, [v for v in views if v is not None], entry.result.points,
+            entry.result.normals, params.spacing, self.config.camera.noise)
+        fused = PointCloud(request_id=rid, label="fused", points=points.astype(np.float32),
+                           weights=weights.astype(np.float32), viewpoint=base.viewpoint,
+                           view_axis=base.view_axis, sample_counts=base.sample_counts,
+                           kept_samples=base.kept_samples, session_id=request.session_id,
+                           iteration=request.iteration,
+                           timings_ms={"fuse": round((time.perf_counter() - t0) * 1e3, 3)})
+        self._fused_pub.put(fused)
+        log.info("fusion %s: capture %s and %d views -> %d voxels (%d from the views) in "
+                 "%.0f ms", rid, first, len(views), len(points), int((origin >= 0).sum()),
+                 fused.timings_ms["fuse"])
+        self._clustered(fused)
 
     def cluster(self, cloud: PointCloud, params: PipelineConfig) -> Entry:
         t0 = time.perf_counter()
         hook = self._hook(cloud) if params.debug else None
-        result = process_cloud(cloud.points, cloud.viewpoint, cloud.view_axis, params, hook)
+        result = process_cloud(cloud.points, cloud.viewpoint, cloud.view_axis, params, hook,
+                               cloud.weights, visible=cloud.label == "fused")
         s = result.summary
         self._clusters_pub.put(Clusters(
             request_id=cloud.request_id, points=result.points, normals=result.normals,

@@ -42,10 +42,13 @@ class Voxels(NamedTuple):
 
 
 def voxel_downsample(points: np.ndarray, spacing: float,
-                     normals: np.ndarray | None = None) -> Voxels:
+                     normals: np.ndarray | None = None,
+                     weights: np.ndarray | None = None) -> Voxels:
     """Average the points (and normals) in each cube of side `spacing` of a world-anchored grid.
 
-    An average stays inside its voxel, so a second pass changes nothing.
+    An average stays inside its voxel, so a second pass changes nothing; with `weights`
+    (the returns each point stands for: voxel means) the means are weighted and the
+    counts are the weights' sums, so a second pass keeps the counts too.
     """
     if spacing <= 0:
         raise ValueError(f"spacing must be positive, got {spacing}")
@@ -70,6 +73,10 @@ def voxel_downsample(points: np.ndarray, spacing: float,
         inverse, counts = lookup[flat], counts[occupied]
     else:
         occupied, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
+    if weights is not None:
+        w = np.asarray(weights, dtype=np.float64)
+        counts = np.bincount(inverse, w, minlength=len(counts))
+        rows = rows * w
     out = _sum_rows(inverse, rows, len(counts)) / counts[:, None]
     # Rounding can push the mean of points lying on a voxel face just across it, which a
     # second pass would then put into the neighbour: such a coordinate takes a member's.

@@ -19,12 +19,14 @@ from common.config import Config
 from common.messages import CaptureRequest, MessageError, PointCloud, RgbdFrame
 from common.pipeline import PerceptionError, Timings
 from common.service import RequestLog, release_freed_memory, service_main
+from services.profiler.survey import SurveyCloud
 from services.sampler.pipeline import frame_cloud, merge_samples
 from services.sampler.stages import FrameCloud, same_pose
 
 log = logging.getLogger("sampler")
 
 CLOUDS_KEPT = 4  # merged clouds kept to send again (a few MB each)
+VIEWS_KEPT = 64  # survey views' answers kept to send again (voxel means, tens of kB each)
 
 
 class SamplerService:
@@ -45,6 +47,8 @@ class SamplerService:
         # A capture asked for again (its cloud lost) gets the same cloud, not new frames.
         self._captures = RequestLog("sampler", bus.publisher(self.keys.cloud, PointCloud).put,
                                     CLOUDS_KEPT, refuse=lambda *a: self.admission.refuse(*a))
+        self._views = RequestLog("sampler", bus.publisher(self.keys.cloud, PointCloud).put,
+                                 VIEWS_KEPT, refuse=lambda *a: self.admission.refuse(*a))
         self.admission: Admission | None = None
         # Every frame a capture merges, tagged with the capture: a recording then holds the
         # exact inputs of each cloud (the camera stream holds other frames than the query's).
@@ -175,7 +179,10 @@ class SamplerService:
             self.admission.refuse(request.request_id, "too_large", f"{request.samples} samples "
                                   f"asked for; at most admission.max_samples = {most}")
             return
-        if self._captures.repeated(request.request_id):
+        if request.role == "fuse":  # the profiler fuses a survey: no frames to take
+            return
+        answers = self._views if request.role == "view" else self._captures
+        if answers.repeated(request.request_id):
             return
         t0 = time.perf_counter()
         params = self.config.pipeline
@@ -200,13 +207,18 @@ class SamplerService:
             cloud = self.merged(request, frames, clouds, timings)
         except PerceptionError as exc:
             self.bus.report_error(self.keys.capture, str(exc), request.request_id)
-            self._captures.forget(request.request_id)
+            answers.forget(request.request_id)
             return
         finally:
             for future in sent:  # the frames go out before the cloud
                 future.result()
+        if request.role == "view":  # the profiler keeps it, as voxel means, for the fusion
+            view = SurveyCloud.of(cloud.points, cloud.viewpoint, cloud.view_axis,
+                                  self.config.pipeline.spacing)
+            cloud = dataclasses.replace(cloud, label="survey_view", points=view.points,
+                                        colors=None, weights=view.weights)
         cloud.timings_ms["after_last_frame"] = round((time.perf_counter() - t_last) * 1e3, 3)
-        self._captures.answer(request.request_id, cloud)
+        answers.answer(request.request_id, cloud)
         self.captures += 1
         log.info("capture %s: %d frames from the %s in %.0f ms; merged %d points of samples "
                  "%s (counts %s), %.1f ms after the last frame", request.request_id,

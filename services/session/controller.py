@@ -1,7 +1,8 @@
 """The inspection session: the original's notebook flow as steps over the bus.
 
-Manual mode: start pose -> capture s frames -> clusters (choose) -> profiles -> targets
--> IK check -> preview (confirm) -> execute -> save. Auto mode repeats capture to execute
+Manual mode: start pose -> capture s frames -> clusters (choose) -> survey (views close
+to the object, fused with the capture) -> profiles -> targets -> IK check -> preview
+(confirm) -> execute -> save. Auto mode repeats capture to execute
 for N iterations along the object; the targets service stitches the iterations into one
 path. Every step publishes a SessionStatus, so the recording holds the whole session.
 
@@ -93,19 +94,22 @@ class InspectionSession:
 
     # -- steps ----------------------------------------------------------------------
 
-    def move_to(self, start_pose: str) -> None:
-        if start_pose not in self.config.start_poses:
-            raise StepFailed("start_pose", "session", f"unknown start pose {start_pose!r} "
+    def move_to(self, start_pose: str = "", q: list[float] | None = None,
+                step: str = "start_pose") -> None:
+        """Move the arm to a named start pose, or to the joints `q`."""
+        if q is None and start_pose not in self.config.start_poses:
+            raise StepFailed(step, "session", f"unknown start pose {start_pose!r} "
                              f"(known: {', '.join(sorted(self.config.start_poses))})")
         t0 = time.perf_counter()
         cid = f"{self.request_id}-move-{uuid.uuid4().hex[:6]}"
-        self.report("start_pose", f"moving to {start_pose}", 0.05)
+        goal = start_pose or "the capture's joints"
+        self.report(step, f"moving to {goal}", 0.05)
         move = m.MotionCommand(request_id=cid, command="move_to", start_pose=start_pose,
-                               deadline_s=self.config.session.step_timeout_s)
-        result = self.requests.call("start_pose", "motion", m.MotionResult, cid,
+                               q=list(q or []), deadline_s=self.config.session.step_timeout_s)
+        result = self.requests.call(step, "motion", m.MotionResult, cid,
                                     lambda: self._motion.put(move), resend=False)
         if result.status != "completed":
-            raise StepFailed("start_pose", "motion", f"move to {start_pose} {result.status}: "
+            raise StepFailed(step, "motion", f"move to {goal} {result.status}: "
                              f"{result.reason}")
         self._timed("move", t0)
 
@@ -160,6 +164,111 @@ class InspectionSession:
         on_object = np.isin(clusters.labels, chosen)  # the coverage map's patches
         self._object_parts.append((clusters.points[on_object], clusters.normals[on_object]))
         return chosen
+
+    def survey(self, rid: str, mode: str, chosen: list[int], samples: int,
+               iteration: int) -> tuple[str, list[int]]:
+        """The survey (`[survey]`, services/profiler.survey.py): the views strategy's views
+        of the chosen clusters at `survey.standoff`, a capture at each reachable one, and
+        their fusion with capture `rid`; returns the fused capture's id and the clusters
+        of it that are the chosen object. Nothing to survey (no view reachable, every
+        view's capture failed) leaves the first capture, with a warning."""
+        from services.camera.service import joint_positions
+        from services.profiler.survey import clusters_on
+
+        cfg = self.config
+        t0 = time.perf_counter()
+        state = self.inbox.joint_state
+        if state is None:
+            raise StepFailed("survey", "motion", "no joint state: where the capture was taken "
+                             "is unknown")
+        capture_q = joint_positions(state)
+        self.report("survey", f"planning survey views at {cfg.survey.standoff:.2f} m", 0.36)
+        began = time.monotonic()
+        request = m.ProfileRequest(
+            request_id=rid, mode=mode, cluster_ids=chosen, iteration=iteration,
+            parameters={"strategy": "views", "z_offset": cfg.survey.standoff},
+            deadline_s=cfg.session.step_timeout_s)
+        self.requests.call("survey", "profiler", m.Profiles, rid,
+                           lambda: self._profile.put(request), resend=False)
+        views = self.requests.call("survey", "targets", m.InspectionTargets, rid, lambda: None,
+                                   resend=False, since=began,
+                                   again=lambda: self._profile.put(request))
+        plan = self.check_ik(views, record=False)
+        reach = np.flatnonzero(plan.reachable)[:cfg.survey.max_views]
+        self.summary.update(survey_views=len(plan.q), survey_views_reachable=int(
+            plan.reachable.sum()))
+        self.report("survey", f"{len(reach)} of {len(plan.q)} survey views to visit", 0.37)
+        timeout = cfg.session.step_timeout_s + 1.5 * plan.cycle_time_s / (
+            cfg.motion.sim_speed if cfg.motion.backend == "sim" else 1.0)
+        captured: list[str] = []
+        for n, i in enumerate(reach):
+            moved = self._move_to_target(f"{rid}-survey", plan, int(i), timeout, "survey")
+            if moved.status != "completed":
+                raise StepFailed("survey", "motion", f"moving to survey view {i} "
+                                 f"{moved.status}: {moved.reason}")
+            _, why = self.inbox.settled(cfg.shots.settle_velocity_rad_s,
+                                        cfg.shots.settle_timeout_s)
+            if why:
+                log.warning("[survey] view %d: %s; capturing anyway", i, why)
+            view_id = f"{rid}-view-{i}"
+            capture = m.CaptureRequest(request_id=view_id, samples=samples,
+                                       camera_id=cfg.camera.camera_id,
+                                       session_id=self.request_id, iteration=iteration,
+                                       deadline_s=cfg.session.step_timeout_s, role="view")
+            try:
+                self.requests.call("survey", "sampler", m.PointCloud, view_id,
+                                   lambda c=capture: self._capture.put(c))
+            except StepFailed as exc:  # one view less: the capture's own points stay there
+                log.warning("[survey] view %d not captured: %s", i, exc.reason)
+                continue
+            captured.append(view_id)
+            if n % 10 == 9:
+                self.report("survey", f"{len(captured)} of {len(reach)} views captured", 0.37)
+        self.summary["survey_views_captured"] = (self.summary.get("survey_views_captured", 0)
+                                                 + len(captured))
+        if len(reach):  # the path is planned from where the capture was taken, as without
+            self.move_to(q=capture_q.tolist(), step="survey")
+        if not captured:
+            log.warning("[survey] no view captured; profiling the first capture")
+            self._timed("survey", t0)
+            return rid, chosen
+        fused = f"{rid}-fused"
+        capture_began = time.monotonic()
+        self._last_capture = m.CaptureRequest(
+            request_id=fused, samples=1, camera_id=cfg.camera.camera_id,
+            session_id=self.request_id, iteration=iteration, role="fuse",
+            fuse=[rid, *captured], deadline_s=cfg.session.step_timeout_s)
+        clusters = self.requests.call("survey", "profiler", m.Clusters, fused,
+                                      lambda: self._capture.put(self._last_capture),
+                                      since=capture_began)
+        first_object = self._object_parts[-1][0]
+        found = clusters_on(first_object, clusters.points, clusters.labels,
+                            cfg.pipeline.eps)
+        if not found:
+            raise StepFailed("survey", "profiler", "the fused cloud has no cluster on the "
+                             f"object chosen in the first capture ({len(clusters.ids)} "
+                             "clusters)")
+        on_object = np.isin(clusters.labels, found)
+        self._object_parts[-1] = (clusters.points[on_object], clusters.normals[on_object])
+        ms = self._timed("survey", t0)
+        self.report("survey", f"{len(captured)} views fused: {len(clusters.points)} voxels in "
+                    f"{ms / 1e3:.1f} s; object: clusters {found}", 0.38,
+                    survey_views=len(captured), selected=found)
+        return fused, found
+
+    def _move_to_target(self, rid: str, plan: m.MotionPlan, i: int, timeout: float,
+                        step: str, sweep_from: int = -1) -> m.MotionResult:
+        """Move the arm to target i of `plan` (through its targets from `sweep_from`); the
+        motion's result, whatever its status."""
+        cid = f"{rid}-exec-{i}" + (f"-from-{sweep_from}" if sweep_from >= 0 else "")
+        command = m.MotionCommand(request_id=cid, command="execute",
+                                  plan_request_id=plan.request_id, target=i,
+                                  sweep_from=sweep_from,
+                                  deadline_s=self.config.session.step_timeout_s)
+        return self.requests.call(step, "motion", m.MotionResult, cid,
+                                  lambda: self._motion.put(command),
+                                  resend=False, progress=0.8, while_moving=True,
+                                  timeout=timeout)
 
     def profiles_and_targets(self, rid: str, mode: str, cluster_ids: list[int],
                              iteration: int, capture_began: float) -> m.InspectionTargets:
@@ -301,15 +410,7 @@ class InspectionSession:
 
         def move(i: int, sweep_from: int = -1) -> None:
             nonlocal worst, squares, moved_s
-            cid = f"{rid}-exec-{i}" + (f"-from-{sweep_from}" if sweep_from >= 0 else "")
-            command = m.MotionCommand(request_id=cid, command="execute",
-                                      plan_request_id=plan.request_id, target=i,
-                                      sweep_from=sweep_from,
-                                      deadline_s=self.config.session.step_timeout_s)
-            result = self.requests.call("execute", "motion", m.MotionResult, cid,
-                                        lambda: self._motion.put(command),
-                                        resend=False, progress=0.8, while_moving=True,
-                                        timeout=timeout)
+            result = self._move_to_target(rid, plan, i, timeout, "execute", sweep_from)
             worst = max(worst, result.tracking_error_max_rad)
             squares += result.tracking_error_rms_rad ** 2 * result.duration_s
             moved_s += result.duration_s
@@ -629,6 +730,9 @@ class InspectionSession:
             self.capture(rid, samples, iteration)
             chosen = self.clusters(rid, cluster_ids, interactive and iteration == 0,
                                    capture_began)
+            if cfg.survey.enabled:
+                capture_began = time.monotonic()
+                rid, chosen = self.survey(rid, mode, chosen, samples, iteration)
             targets = self.profiles_and_targets(rid, mode, chosen, iteration, capture_began)
             plan = self.check_ik(_tail(targets, executed))
             joints.append(np.where(plan.reachable[:, None], plan.q, np.nan))

@@ -1,0 +1,147 @@
+"""The survey: views close to the object, fused into the first capture cube by cube
+(services/profiler/survey.py), in plain functions and through the sampler and the
+profiler on a real bus."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from common.config import NoiseConfig, load_config
+from common.messages import CaptureRequest, MessageError, PointCloud
+from common.scene import load_scene
+from services.evaluation.pipeline import Evaluator
+from services.profiler.pipeline import process_cloud
+from services.profiler.stages import line_of_sight
+from services.profiler.survey import SurveyCloud, clusters_on, fuse_survey
+from services.sampler.pipeline import sample
+from tests.test_perception import Collector, _bus_overrides, start_services
+
+SPACING = 0.01
+
+
+def _plane(rng: np.random.Generator, n: int, x_max: float, noise_m: float) -> np.ndarray:
+    xy = rng.uniform([-0.2, -0.2], [x_max, 0.2], (n, 2))
+    return np.c_[xy, 0.1 + rng.normal(0.0, noise_m, n)]
+
+
+def test_each_cube_comes_from_its_least_noisy_source():
+    """A sheet seen at grazing incidence from afar (noisy) and by one view square to half
+    of it from close by: that half comes from the view alone, the other half stays the
+    capture's, and what the view saw away from the capture's surface is left out."""
+    rng = np.random.default_rng(0)
+    capture = SurveyCloud.of(_plane(rng, 60000, 0.2, 0.006), np.array([-0.9, 0.0, 0.35]),
+                             np.array([0.9, 0.0, -0.25]), SPACING)
+    seen = _plane(rng, 80000, 0.05, 0.0005)
+    box = rng.uniform([-0.1, -0.05, 0.3], [-0.05, 0.0, 0.32], (2000, 3))  # not on the sheet
+    view = SurveyCloud.of(np.vstack([seen, box]), np.array([-0.07, 0.0, 0.4]),
+                          np.array([0.0, 0.0, -1.0]), SPACING)
+    up = np.tile([0.0, 0.0, 1.0], (len(capture.points), 1))
+    points, weights, origin = fuse_survey(capture, [view], capture.points, up, SPACING,
+                                          NoiseConfig())
+    from_view = origin == 0
+    # the view's half is the view's, at its precision; nothing of the box
+    assert np.abs(points[from_view, 2] - 0.1).max() < 0.003
+    assert points[from_view, 0].max() < 0.07 and not (points[:, 2] > 0.2).any()
+    # the capture's points there go, but for its outliers more than a cube off the sheet
+    left = ~from_view & (points[:, 0] < 0.02)
+    assert left.sum() < 0.02 * (capture.points[:, 0] < 0.02).sum()
+    assert (np.abs(points[left, 2] - 0.1) > 0.015).all()
+    # the rest stays the capture's: what its camera sees of it (its own line of sight)
+    visible = capture.points[line_of_sight(capture.points, capture.viewpoint,
+                                           capture.view_axis, SPACING)]
+    assert (~from_view & (points[:, 0] > 0.1)).sum() == (visible[:, 0] > 0.1).sum() > 100
+    # the view's counts are scaled to the capture's typical voxel
+    assert np.median(weights[from_view]) == pytest.approx(np.median(capture.weights), rel=0.5)
+    assert np.median(view.weights) > 2 * np.median(capture.weights)
+
+
+def test_without_views_the_capture_is_the_fused_cloud():
+    rng = np.random.default_rng(1)
+    capture = SurveyCloud.of(_plane(rng, 20000, 0.2, 0.002), np.array([0.0, 0.0, 0.6]),
+                             np.array([0.0, 0.0, -1.0]), SPACING)
+    up = np.tile([0.0, 0.0, 1.0], (len(capture.points), 1))
+    points, _, origin = fuse_survey(capture, [], capture.points, up, SPACING, NoiseConfig())
+    assert (origin == -1).all() and len(points) > 0.95 * len(capture.points)
+
+
+def test_the_object_is_found_again_among_the_fused_clusters():
+    rng = np.random.default_rng(2)
+    first = rng.uniform(0.0, 0.1, (500, 3))
+    points = np.vstack([first + rng.normal(0, 0.005, first.shape), first + [1.0, 0, 0]])
+    labels = np.r_[np.full(500, 1), np.full(500, 0)]
+    assert clusters_on(first, points, labels, 0.05) == [1]
+    assert clusters_on(first[:0], points, labels, 0.05) == []
+
+
+def test_a_fuse_request_names_its_captures():
+    with pytest.raises(MessageError, match="fuse"):
+        CaptureRequest(request_id="f", samples=1, role="fuse")
+    with pytest.raises(MessageError, match="fuse"):
+        CaptureRequest(request_id="f", samples=1, fuse=["a", "b"])
+    with pytest.raises(MessageError, match="role"):
+        CaptureRequest(request_id="f", samples=1, role="survey")
+    with pytest.raises(MessageError, match="weights"):
+        PointCloud(request_id="p", points=np.zeros((2, 3), np.float32),
+                   weights=np.array([1.0, 0.0], np.float32), viewpoint=np.zeros(3))
+
+
+def _sphere_error_deg(points: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    outward = points - np.array([0.39, 0.0, 0.17])
+    outward /= np.linalg.norm(outward, axis=1, keepdims=True)
+    return np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", normals, outward), -1, 1)))
+
+
+def test_a_survey_through_the_sampler_and_the_profiler(make_bus, router):
+    """The session's survey on a real bus: a capture, views captured and kept as voxel
+    means (not clustered), their fusion clustered under its own id, with normals closer
+    to the sphere's than the capture's; a fusion naming a view the profiler does not
+    hold is refused, naming it."""
+    config = load_config(overrides=_bus_overrides(router), env={})
+    evaluator = Evaluator(load_scene("sphere"), config, "multi-x", 1)
+    start = [evaluator.camera.render(evaluator.q_start, seq=0, stamp=1000.0)]
+    merged = sample(start, config.pipeline)
+    first = process_cloud(merged.points, merged.viewpoint, merged.view_axis, config.pipeline)
+    joints = evaluator.survey_joints(merged, first)
+    assert len(joints) >= 4
+    frames = {"c1": start} | {f"c1-view-{i}": [evaluator.camera.render(q, seq=1,
+                                                                      stamp=1001.0 + i)]
+                              for i, q in enumerate(joints)}
+    camera = make_bus("camera", config)
+
+    def answer(request: CaptureRequest):  # the frames the arm at each view would see
+        yield from frames[request.request_id][:request.samples]
+
+    camera.queryable(camera.keys.camera_frames_query("d435"), CaptureRequest, answer)
+    start_services(make_bus, config)
+    session = make_bus("session", config)
+    seen = Collector(session)
+    capture = session.publisher(session.keys.capture, CaptureRequest)
+    time.sleep(0.3)
+    capture.put(CaptureRequest(request_id="c1", samples=1))
+    clusters = seen.wait("clusters")[0]
+    views = [f"c1-view-{i}" for i in range(len(joints))]
+    for n, view in enumerate(views):  # one at a time, as the session's arm visits them
+        capture.put(CaptureRequest(request_id=view, samples=1, role="view"))
+        seen.wait("cloud", 2 + n)
+    view_clouds = [c for c in seen.items["cloud"] if c.label == "survey_view"]
+    assert {c.request_id for c in view_clouds} == set(views)
+    assert all(c.weights is not None and len(c.points) < 20000 for c in view_clouds)
+    capture.put(CaptureRequest(request_id="c1-fused", samples=1, role="fuse",
+                               fuse=["c1", *views]))
+    fused = seen.wait("clusters", 2)[1]
+    assert fused.request_id == "c1-fused"
+    assert {c.request_id for c in seen.items["clusters"]} == {"c1", "c1-fused"}
+    assert any(c.label == "fused" and c.weights is not None for c in seen.items["cloud"])
+    before = np.isin(clusters.labels, clusters.selected)
+    after = np.isin(fused.labels, clusters_on(clusters.points[before], fused.points,
+                                              fused.labels, config.pipeline.eps))
+    error_before = _sphere_error_deg(clusters.points[before], clusters.normals[before])
+    error_after = _sphere_error_deg(fused.points[after], fused.normals[after])
+    assert np.median(error_after) < 0.6 * np.median(error_before)
+    capture.put(CaptureRequest(request_id="c1-lost", samples=1, role="fuse",
+                               fuse=["c1", "c1-view-99"]))
+    error = seen.wait("error")[0]
+    assert error.request_id == "c1-lost" and "c1-view-99" in error.reason
