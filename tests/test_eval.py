@@ -16,7 +16,7 @@ from common.scene import load_scene
 from services.evaluation.pipeline import Evaluator
 from services.evaluation.thesis import COLUMNS, SAMPLES
 
-STAGES = ("capture", "perception", "targets", "ik", "total")
+STAGES = ("capture", "perception", "survey", "targets", "ik", "total")
 KEYS = ("targets", "reachable_fraction", "normal_error_deg", "standoff_error_mm", "coverage",
         "object_coverage", "planned_normal_error_deg", "inspection", "max_joint_jump_rad",
         "cycle_time_s", "sweep_cycle_time_s", "path_length_m", "runs", "timings_ms")

@@ -49,7 +49,7 @@ from services.targets.views import make_targets
 
 log = logging.getLogger(__name__)
 
-STAGES = ("capture", "perception", "targets", "ik", "total")
+STAGES = ("capture", "perception", "survey", "targets", "ik", "total")
 
 
 class EvaluationError(ValueError):
@@ -335,6 +335,7 @@ def evaluate(scene: str | Scene, config: Config, mode: str | None = None,
                      f"{r.reachable_fraction:.0%} reachable, coverage {r.coverage:.2f} "
                      f"(object {r.object_coverage:.2f}); "
                      f"capture {t['capture']:.0f} ms, perception {t['perception']:.0f} ms, "
+                     f"survey {t['survey']:.0f} ms ({r.survey_views} views), "
                      f"targets {t['targets']:.0f} ms, IK {t['ik']:.0f} ms, "
                      f"score {t['score']:.0f} ms")
     return summarise(scene, config, mode, samples, seed, evaluator, results), results

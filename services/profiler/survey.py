@@ -3,23 +3,23 @@ survey view that saw it with the least depth noise.
 
 The first capture sees much of the object from half a metre or more and at grazing
 incidence, where a D435's depth noise grows fastest (Ahn et al.: as theta / (pi/2 -
-theta)^2; 13 mm at 60 deg and 0.3 m, 3 cm at 70 deg); no normal estimator recovers a
-surface from that noise. A survey moves the camera to views close to and square to the
-surface (the views strategy at `survey.standoff`) and captures at each. Fusion then
-takes, per cube of `CUBE_VOXELS` voxels a side holding some of the capture's cleaned
-surface, the points of the one source (the capture or a view) whose voxels there have the
-least expected noise: Ahn's model at the source's depth and at its incidence on the
-capture's own normal nearby (the source's own normals are noisiest exactly where it
-matters). One source per cube: mixing them would average their small pose and
-calibration differences into the surface. Each source's points are tested for line of
-sight from its own camera; the fused cloud is not tested again from the first viewpoint,
-which sees the surveyed surface at grazing incidence. The survey sharpens the surface the
-capture saw and does not extend it: a view that sees a neighbour, the floor further out,
-the arm or the object's far side adds nothing there (measured: taking the views' points
-in the neighbouring cubes too added the car's lower flanks, seen only obliquely, at a
-p95 normal error of 27 deg against 10). The capture's points away from its surface
-stay, and its points within a cube of a view's chosen surface go (its noise scattered
-that surface over the neighbouring cubes).
+theta)^2; at 0.3 m 1.6 mm head-on, 15 mm at 60 deg, 38 mm at 70 deg); no normal
+estimator recovers a surface from that noise. A survey moves the camera to views close
+to and square to the surface (the views strategy at `survey.standoff`) and captures at
+each. Fusion then takes, per cube of `CUBE_VOXELS` voxels a side holding some of the
+capture's cleaned surface, the points of the one source (the capture or a view) whose
+voxels there have the least expected noise: Ahn's model at the source's depth and at its
+incidence on the capture's own normal nearby (the source's own normals are noisiest
+exactly where it matters). One source per cube: mixing them would average their small
+pose and calibration differences into the surface. Each source's points are tested for
+line of sight from its own camera; the fused cloud is not tested again from the first
+viewpoint, which sees the surveyed surface at grazing incidence. The survey sharpens the
+surface the capture saw and does not extend it: a view that sees a neighbour, the floor
+further out, the arm or the object's far side adds nothing there (measured: taking the
+views' points in the neighbouring cubes too added the car's lower flanks, seen only
+obliquely, at a p95 normal error of 27 deg against 10). The capture's points away from
+its surface stay, and its points within a cube of a view's chosen surface go (its noise
+scattered that surface over the neighbouring cubes).
 
 Clouds are kept as voxel means with their counts (`SurveyCloud`): a view holds a few
 thousand voxels where its frame held 300 000 points, so a survey of a hundred views

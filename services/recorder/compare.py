@@ -98,8 +98,8 @@ def max_angle_deg(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def compare_cloud(rid: str, recorded: m.PointCloud, new: m.PointCloud,
-                  tol: Tolerances) -> Rows:
-    rows = Rows(rid, "capture")
+                  tol: Tolerances, step: str = "capture") -> Rows:
+    rows = Rows(rid, step)
     rows.count("kept samples", recorded.kept_samples, new.kept_samples)
     if rows.count("cloud points", len(recorded.points), len(new.points)):
         rows.measure("cloud positions", max_distance(recorded.points, new.points),

@@ -5,7 +5,8 @@ The command starts router, sampler, profiler, targets and motion (as `surfpath u
 --only` would) on a private loopback port with the given configuration. Then, per
 recorded capture, in recorded order and as fast as the services answer, it
 - answers the sampler's frame query with the frames the recorded capture merged,
-  and sends the recorded capture request: the new cloud, and the profiler's clusters;
+  and sends the recorded capture request: the new cloud, and the profiler's clusters
+  (a survey's views: their clouds; its fusion: the profiler's fused cloud and clusters);
 - sends each recorded profile request: the new profiles, and the targets made from
   them. A request whose clusters were the profiler's own choice asks for the new
   clusters' choice (what `inspect --yes` does); one naming other clusters keeps them;
@@ -126,16 +127,21 @@ class Regression:
                                   status=c.NOT_RECORDED))
             return
         self._capture.put(step.request)
+        name = {"view": "survey view", "fuse": "survey fusion"}.get(step.request.role,
+                                                                     "capture")
+        source = "profiler" if step.request.role == "fuse" else "sampler"
         try:
-            cloud = self._wait(m.PointCloud, rid, "cloud from the sampler")
+            cloud = self._wait(m.PointCloud, rid, f"cloud from the {source}")
         except StepError as exc:
-            out.rows.append(_failed(rid, "capture", "cloud points", _count(step.cloud), exc))
+            out.rows.append(_failed(rid, name, "cloud points", _count(step.cloud), exc))
             return
         if step.cloud is None:
-            out.rows.append(c.Row(rid, "capture", "cloud points", "-", str(len(cloud.points)),
+            out.rows.append(c.Row(rid, name, "cloud points", "-", str(len(cloud.points)),
                                   status=c.NOT_RECORDED))
         else:
-            out.rows += c.compare_cloud(rid, step.cloud, cloud, self.tol)
+            out.rows += c.compare_cloud(rid, step.cloud, cloud, self.tol, name)
+        if step.request.role == "view":  # kept for the fusion, not clustered
+            return
         try:
             clusters = self._wait(m.Clusters, rid, "clusters from the profiler")
         except StepError as exc:

@@ -1,7 +1,9 @@
 """A recording read back as the steps of its inspections: each step's inputs and outputs.
 
 A capture step is a `sampler/capture` request, the frames the sampler merged for it
-(`sampler/frame`), its cloud, its clusters and the errors reported for it. Each
+(`sampler/frame`), its cloud, its clusters and the errors reported for it; a survey's
+view (a capture of role "view": its cloud, no clusters) and fusion (role "fuse": the
+profiler's fused cloud and its clusters, no frames) are capture steps too. Each
 `profiler/request` for that capture is a profile step: the request, its profiles, the
 targets made from them and the IK plan of those targets (`motion/plan`, the reply to
 the session's `motion/ik` query), with the arm's joint state the IK started from (the
@@ -24,6 +26,10 @@ import numpy as np
 from common import messages as m
 from common.keys import Keys
 from services.recorder.replay import RecordingReader, decode_recorded
+
+# A capture's own cloud, by its role: merged (a capture), survey_view (a survey view's
+# voxel means), fused (a survey's fusion, made by the profiler); not the debug stages'.
+CAPTURE_CLOUDS = ("merged", "survey_view", "fused")
 
 
 @dataclass
@@ -66,8 +72,10 @@ class CaptureStep:
                 or any(p.profiles is not None for p in self.profiles))
 
     def missing_inputs(self, keys: Keys) -> str:
-        """What the recording lacks to run this capture again; "" when nothing."""
-        if len(self.frames) >= self.request.samples or not self.recorded_outputs:
+        """What the recording lacks to run this capture again; "" when nothing (a fusion
+        takes no frames: its inputs are the captures before it)."""
+        if (self.request.role == "fuse" or len(self.frames) >= self.request.samples
+                or not self.recorded_outputs):
             return ""
         return (f"the frames the sampler merged ({keys.sampler_frame}): {len(self.frames)} of "
                 f"{self.request.samples} recorded (a recording made before surfpath recorded "
@@ -143,7 +151,7 @@ def read_steps(path: str | Path, keys: Keys = Keys()) -> RecordedSession:
             if entry.request is None:  # a request sent again is the same capture
                 entry.request = item
                 order.append(item.request_id)
-        elif not isinstance(item, m.PointCloud) or item.label == "merged":
+        elif not isinstance(item, m.PointCloud) or item.label in CAPTURE_CLOUDS:
             getattr(entry, kinds[msg.key]).append(item)
     captures = [_step(found[rid]) for rid in order]
     return RecordedSession(Path(path), captures, reader.messages, reader.truncated,

@@ -170,6 +170,10 @@ def run_session(bus: Bus, command: str, args: dict[str, Any], timeout: float,
 
 def print_summary(summary: dict[str, Any], echo: Callable[[str], None] = print) -> None:
     rows = [("frames", "frames"), ("points", "points in cloud"), ("clusters", "clusters"),
+            ("survey_views", "survey views planned"),
+            ("survey_views_reachable", "survey views reachable"),
+            ("survey_views_captured", "survey views captured"),
+            ("survey_skipped", "survey skipped"),
             ("profiles", "profiles"), ("profile_points", "profile points"),
             ("targets", "targets"), ("reachable", "reachable"), ("unreachable", "unreachable"),
             ("executed_targets", "executed"),

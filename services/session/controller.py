@@ -167,11 +167,12 @@ class InspectionSession:
 
     def survey(self, rid: str, mode: str, chosen: list[int], samples: int,
                iteration: int) -> tuple[str, list[int]]:
-        """The survey (`[survey]`, services/profiler.survey.py): the views strategy's views
+        """The survey (`[survey]`, services/profiler/survey.py): the views strategy's views
         of the chosen clusters at `survey.standoff`, a capture at each reachable one, and
         their fusion with capture `rid`; returns the fused capture's id and the clusters
-        of it that are the chosen object. Nothing to survey (no view reachable, every
-        view's capture failed) leaves the first capture, with a warning."""
+        of it that are the chosen object. Nothing to survey (no views planned, none
+        reachable, every view's capture failed) leaves the first capture, with a
+        warning."""
         from services.camera.service import joint_positions
         from services.profiler.survey import clusters_on
 
@@ -188,15 +189,23 @@ class InspectionSession:
             request_id=rid, mode=mode, cluster_ids=chosen, iteration=iteration,
             parameters={"strategy": "views", "z_offset": cfg.survey.standoff},
             deadline_s=cfg.session.step_timeout_s)
-        self.requests.call("survey", "profiler", m.Profiles, rid,
-                           lambda: self._profile.put(request), resend=False)
-        views = self.requests.call("survey", "targets", m.InspectionTargets, rid, lambda: None,
-                                   resend=False, since=began,
-                                   again=lambda: self._profile.put(request))
-        plan = self.check_ik(views, record=False)
+        try:
+            self.requests.call("survey", "profiler", m.Profiles, rid,
+                               lambda: self._profile.put(request), resend=False)
+            views = self.requests.call("survey", "targets", m.InspectionTargets, rid,
+                                       lambda: None, resend=False, since=began,
+                                       again=lambda: self._profile.put(request))
+            plan = self.check_ik(views, record=False)
+        except StepFailed as exc:  # nothing to survey: the first capture is profiled
+            log.warning("[survey] no survey views (%s: %s); profiling the first capture",
+                        exc.service, exc.reason)
+            self.summary["survey_skipped"] = exc.reason
+            self._timed("survey", t0)
+            return rid, chosen
         reach = np.flatnonzero(plan.reachable)[:cfg.survey.max_views]
-        self.summary.update(survey_views=len(plan.q), survey_views_reachable=int(
-            plan.reachable.sum()))
+        for key, count in (("survey_views", len(plan.q)),  # over auto mode's iterations
+                           ("survey_views_reachable", int(plan.reachable.sum()))):
+            self.summary[key] = self.summary.get(key, 0) + count
         self.report("survey", f"{len(reach)} of {len(plan.q)} survey views to visit", 0.37)
         timeout = cfg.session.step_timeout_s + 1.5 * plan.cycle_time_s / (
             cfg.motion.sim_speed if cfg.motion.backend == "sim" else 1.0)
