@@ -30,6 +30,11 @@ the scene's collision checker, no bus and no other service running.
 
 `stack_rss_mb`: resident memory of every service process (children included) after the
 inspections, and the total.
+
+The survey (`[survey]`, on by default) is off here: with it the plan follows the survey's
+moves to its views and their captures (seconds of arm motion; the session's `survey` step
+time), and the latency measured is that of the processing chain from one capture to its
+checked plan, which the fused capture's plan goes through again.
 """
 
 from __future__ import annotations
@@ -292,6 +297,9 @@ def run(quick: bool = False) -> dict[str, Any]:
     env.update({"SURFPATH__RECORDER__DIRECTORY": json.dumps(str(tmp / "recordings")),
                 "SURFPATH__SESSION__PATHS_DIRECTORY": json.dumps(str(tmp / "paths")),
                 "SURFPATH__SHOTS__DIRECTORY": json.dumps(str(tmp / "inspections")),
+                # the processing chain from one capture: a survey puts its views' moves
+                # and captures between the capture and the plan (see the module docstring)
+                "SURFPATH__SURVEY__ENABLED": "false",
                 "SURFPATH_LOG": "INFO"})  # the camera's capture lines name the frames
     services = select(load_compose(), ["viewer"])
     viewer = services["viewer"]

@@ -117,16 +117,19 @@ class RequestLog:
             collections.OrderedDict()
         self._lock = threading.Lock()
 
-    def repeated(self, request_id: str) -> bool:
+    def repeated(self, request_id: str, key: str | None = None) -> bool:
         """True (having answered again) for a request seen before; else notes it as under
-        way and returns False: the caller acts on it, then calls `answer` or `forget`."""
+        way and returns False: the caller acts on it, then calls `answer` or `forget`.
+        `key` (default the request id) is what makes two requests the same, where one id
+        names several (the targets service: a capture's profiles and its survey's views)."""
+        key = request_id if key is None else key
         with self._lock:
-            if request_id not in self._answers:
-                self._answers[request_id] = None
+            if key not in self._answers:
+                self._answers[key] = None
                 while len(self._answers) > self._keep:
                     self._answers.popitem(last=False)
                 return False
-            answer = self._answers[request_id]
+            answer = self._answers[key]
         if answer is None:
             self._log.info("%s again: still under way, not started twice", request_id)
             if self._refuse is not None:
@@ -136,14 +139,15 @@ class RequestLog:
             self._publish(answer)
         return True
 
-    def answer(self, request_id: str, answer: m.Message) -> None:
+    def answer(self, request_id: str, answer: m.Message, key: str | None = None) -> None:
         """Publish `answer` and keep it for a repeat of the request."""
+        key = request_id if key is None else key
         with self._lock:
-            if request_id in self._answers:
-                self._answers[request_id] = answer
+            if key in self._answers:
+                self._answers[key] = answer
         self._publish(answer)
 
-    def forget(self, request_id: str) -> None:
+    def forget(self, request_id: str, key: str | None = None) -> None:
         """The request failed (and was reported): a repeat of it is acted on anew."""
         with self._lock:
-            self._answers.pop(request_id, None)
+            self._answers.pop(request_id if key is None else key, None)

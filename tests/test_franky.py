@@ -106,8 +106,10 @@ def test_demo_runs_a_whole_inspection_on_the_simulated_fr3(franky_sim, tmp_path:
         if target is not None:
             target.append(decode_recorded(recorded, keys))
     assert "robot fr3, backend franky" in (out / "services.log").read_text()
-    # with shots, the plan runs target by target: one motion (and result) per target
-    execute = [r for r in results if r.command == "execute"]
+    # with shots, the plan runs target by target: one motion (and result) per target (the
+    # survey's moves to its views before are motions of their own plan)
+    execute = [r for r in results if r.command == "execute" and "-survey-" not in r.request_id]
+    assert len(execute) < len([r for r in results if r.command == "execute"])
     assert all(r.status == "completed" for r in execute), results
     worst = max(r.tracking_error_max_rad for r in execute)
     assert worst == pytest.approx(tracking_max, abs=1e-5)

@@ -171,3 +171,37 @@ def test_target_inside_a_scene_object_is_unreachable_with_the_object_named() -> 
     assert not result.reachable[0]
     assert "crate0" in result.reasons[0] and result.reasons[0].startswith("collision:")
     assert result.reachable[-1]  # the far end of the profile is clear of the box
+
+
+def test_a_target_reached_only_through_a_reconfiguration_inside_its_profile_is_left_out():
+    """Its profile's neighbours reach each other on one branch: the odd target (in the
+    middle, or at an end) is marked unreachable with the reason; a jump that is not a lone
+    target's (a profile of one, a whole run on another branch) stays, and so does a large
+    change where the camera turns about as much (a wavy surface's neighbours)."""
+    from services.motion.ik import IkResult
+    from services.motion.plan import drop_lone_reconfigurations
+
+    n = 14
+    q = np.zeros((n, 7))
+    q[:, 0] = np.arange(n) * 0.05  # a smooth sweep ...
+    q[2, 5] = 3.0  # ... with one target in the middle of profile 0 on another branch
+    q[5, 6] = 2.5  # the end of profile 0
+    q[6, 3] = 1.5  # a profile of one target
+    q[11:, 4] = 2.0  # profile 2: its last three on another branch, not a lone target
+    profiles = np.array([0, 0, 0, 0, 0, 0, 1, 2, 2, 2, 2, 2, 2, 2])
+    ik = IkResult("camera", True, q, np.ones(n, bool), [""] * n, np.zeros(n),
+                  np.zeros(n), np.zeros(n), np.zeros(n, np.int32))
+    poses = np.tile([0.4, 0.0, 0.4, 1.0, 0.0, 0.0, 0.0], (n, 1))  # looking down, all
+    turned = poses.copy()
+    half = (np.pi - 1.3) / 2  # target 2's optical axis turned 1.3 rad from its neighbours'
+    turned[2, 3:] = [np.sin(half), 0.0, 0.0, np.cos(half)]
+    assert drop_lone_reconfigurations(ik, turned, profiles) == 1  # 3.0 < 0.5 + 2 x 1.3 rad
+    assert ik.reachable[2] and not ik.reachable[5]
+    ik.reachable[:] = True
+    ik.reasons = [""] * n
+    assert drop_lone_reconfigurations(ik, poses, profiles) == 2
+    assert np.flatnonzero(~ik.reachable).tolist() == [2, 5]
+    assert ik.reasons[2].startswith("reconfiguration: ") and "3.00 rad from target 1" in \
+        ik.reasons[2]
+    assert "2.50 rad from target 4" in ik.reasons[5]
+    assert drop_lone_reconfigurations(ik, poses, profiles) == 0  # nothing lone is left

@@ -244,8 +244,8 @@ def test_requests_of_version_1_still_decode_and_deadlines_are_checked():
     old = {"_type": "CaptureRequest", "_v": 1, "request_id": "r", "samples": 2}
     request = m.CaptureRequest.decode(msgpack.packb(old))
     assert request.deadline_s == 0.0 and request.samples == 2
-    with pytest.raises(m.MessageError, match="_v"):
-        m.CaptureRequest.decode(msgpack.packb({**old, "_v": 3}))
+    with pytest.raises(m.MessageError, match="_v"):  # newer than this code knows
+        m.CaptureRequest.decode(msgpack.packb({**old, "_v": m.CaptureRequest.VERSION + 1}))
     with pytest.raises(m.MessageError, match="deadline_s"):
         m.MotionCommand(request_id="r", command="stop", deadline_s=-1.0)
     with pytest.raises(m.MessageError, match="refused"):

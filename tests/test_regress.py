@@ -62,6 +62,9 @@ def recordings(tmp_path_factory) -> Recordings:
            # the plan runs as one motion (no shots): one execution result per plan, and
            # the recorder is killed during the second
            "SURFPATH__SHOTS__ENABLED": "false",
+           # one plan per iteration, the steps of one capture each (a survey's views and
+           # fusion regress in test_end_to_end's demo recording)
+           "SURFPATH__SURVEY__ENABLED": "false",
            "SURFPATH__MOTION__SIM_SPEED": "2"}
     stack = Stack(select(load_compose(), []), env, log_file=out / "services.log")
     stack.start()

@@ -116,8 +116,10 @@ def _targets_of_an_inspection(config: Config, backend) -> m.InspectionTargets:
 
 def test_an_inspection_from_a_recording_plans_the_simulated_camera_s_targets(
         port, router, tmp_path: Path):
+    # the recording holds the start pose's frames only: no survey, whose views it lacks
     config = load_config(overrides=[*bus_overrides(port), *SMALL, "camera.noise.enabled=false",
-                                    f'session.paths_directory="{tmp_path}"'], env={})
+                                    f'session.paths_directory="{tmp_path}"',
+                                    "survey.enabled=false"], env={})
     frames, _ = _frames(config, 3)
     path = tmp_path / "default.db3"
     write_recording(path, frames, config.camera.fps)

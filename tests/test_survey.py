@@ -145,3 +145,18 @@ def test_a_survey_through_the_sampler_and_the_profiler(make_bus, router):
                                fuse=["c1", "c1-view-99"]))
     error = seen.wait("error")[0]
     assert error.request_id == "c1-lost" and "c1-view-99" in error.reason
+
+
+def test_a_survey_with_no_reachable_view_profiles_the_first_capture(stack_factory):
+    """Views 1.5 m from the sphere are out of the arm's reach: the session reports the
+    survey skipped, naming why, and plans from the first capture."""
+    from services.session.client import run_session
+
+    _, bus = stack_factory("sphere", {"SURFPATH__SURVEY__STANDOFF": "1.5"})
+    final = run_session(bus, "inspect", {"yes": True, "mode": "multi-x", "execute": False},
+                        timeout=120, echo=lambda s: None)
+    assert final.state == "done", final.message
+    summary = final.outcome["summary"]
+    assert summary["survey_views"] > 0 and summary["survey_views_reachable"] == 0
+    assert summary["survey_skipped"] == "no view captured"
+    assert summary["targets"] > 0 and summary["reachable"] > 0

@@ -211,9 +211,11 @@ class Evaluator:
                               weights=weights, visible=True)
         first_object = clusters.points[np.isin(clusters.labels, clusters.selected)]
         found = clusters_on(first_object, fused.points, fused.labels, params.eps)
-        if not found:
-            raise EvaluationError("the fused cloud has no cluster on the object chosen in "
-                                  f"the first capture ({len(fused.summary.ids)} clusters)")
+        if not found:  # as the session does: the first capture is profiled
+            log.warning("the fused cloud has no cluster on the object chosen in the first "
+                        "capture (%d clusters); profiling the first capture",
+                        len(fused.summary.ids))
+            return clusters, list(clusters.selected), 0
         return fused, found, len(seen)
 
     def _sweep(self, waypoints: np.ndarray, ids: np.ndarray):

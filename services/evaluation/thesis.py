@@ -11,6 +11,8 @@ frames per capture, five runs each. Per run the thesis' columns:
 - targets: final targets after Algorithm 2's filters and coord_skip.
 The camera is the thesis' simulated one (`camera.model = "thesis"`, 69.4 deg HFOV),
 whatever the config's model: its field of view sets how much of the scene a capture sees.
+The thesis' pipeline had no survey: the table is of the first capture (`survey.enabled`
+false), as the thesis' columns are.
 """
 
 from __future__ import annotations
@@ -58,8 +60,9 @@ def run_table(config: Config, runs: int = 5, seed: int = 0, mode: str | None = N
     if isinstance(scene, str):
         scene = load_scene(scene)
     mode = mode or config.pipeline.profile_mode
-    config = dataclasses.replace(config, camera=dataclasses.replace(config.camera,
-                                                                    model=CAMERA_MODEL))
+    config = dataclasses.replace(
+        config, camera=dataclasses.replace(config.camera, model=CAMERA_MODEL),
+        survey=dataclasses.replace(config.survey, enabled=False))
     out: dict[str, Any] = {}
     for s in SAMPLES:
         evaluator = Evaluator(scene, config, mode, s)

@@ -19,7 +19,7 @@ from itertools import pairwise
 import numpy as np
 
 from common import messages as m
-from common.geometry import matrix_to_pose7
+from common.geometry import matrix_to_pose7, pose7_to_matrix
 from common.robot import CAMERA_FRAME
 from services.motion.collision import CollisionChecker
 from services.motion.ik import IkResult, IkSolver
@@ -99,6 +99,55 @@ def choose_branches(solver: IkSolver, poses: np.ndarray, ik: IkResult, frame: st
     return moved
 
 
+def drop_lone_reconfigurations(ik: IkResult, poses: np.ndarray,
+                               profile_ids: np.ndarray | None) -> int:
+    """Mark unreachable, with the reason, each target that its profile reaches only through
+    a wrist reconfiguration while the profile on its other side goes on without one: its
+    neighbours in the profile (before and after it, or the two on its one side at an end)
+    reach each other without one, and it lies farther from them. A change of
+    configuration is a reconfiguration when it exceeds BRANCH_JUMP_RAD plus twice the
+    angle the optical axis turns between the two targets (a wrist turns with the camera;
+    on a wavy surface neighbours' axes differ by tens of degrees). Such a target (one
+    normal turned past what the branch reaches, at a sharp edge) would swing the arm
+    through a far configuration and back between neighbours. Returns how many."""
+    if profile_ids is None:
+        return 0
+    visited = np.flatnonzero(ik.reachable)
+    if len(visited) < 3:
+        return 0
+    q, profile = ik.q[visited], np.asarray(profile_ids)[visited]
+    axes = pose7_to_matrix(np.asarray(poses, dtype=float)[visited])[:, :3, 2]
+
+    def far(a: np.ndarray, b: np.ndarray) -> np.ndarray:  # a reconfiguration from a to b
+        turn = np.arccos(np.clip(np.einsum("ij,ij->i", axes[a], axes[b]), -1.0, 1.0))
+        return np.abs(q[b] - q[a]).max(axis=1) > BRANCH_JUMP_RAD + 2.0 * turn
+
+    k = np.arange(1, len(visited) - 1)
+    before = profile[k - 1] == profile[k]
+    after = profile[k + 1] == profile[k]
+    lone = np.zeros(len(visited), dtype=bool)
+    lone[k] = before & after & far(k - 1, k) & far(k, k + 1) & ~far(k - 1, k + 1)
+    # at a profile's end, its two neighbours on the one side reach each other
+    starts = np.r_[True, profile[1:] != profile[:-1]]
+    ends = np.r_[profile[1:] != profile[:-1], True]
+    end = np.flatnonzero(ends)
+    end = end[end >= 2]
+    end = end[(profile[end - 2] == profile[end]) & (profile[end - 1] == profile[end])]
+    lone[end[far(end - 1, end) & ~far(end - 2, end - 1)]] = True
+    start = np.flatnonzero(starts)
+    start = start[start < len(visited) - 2]
+    start = start[(profile[start + 2] == profile[start]) & (profile[start + 1] == profile[start])]
+    lone[start[far(start, start + 1) & ~far(start + 1, start + 2)]] = True
+    for n in np.flatnonzero(lone):
+        neighbour = n - 1 if n > 0 and profile[n - 1] == profile[n] else n + 1
+        ik.reachable[visited[n]] = False
+        ik.reasons[visited[n]] = (
+            f"reconfiguration: reached only on another IK branch than its profile's "
+            f"neighbours ({float(np.abs(q[n] - q[neighbour]).max()):.2f} rad from target "
+            f"{int(visited[neighbour])}), which reach each other without one")
+    return int(lone.sum())
+
+
 def _smooth_chain(chain: np.ndarray, q_next: np.ndarray, chain_profiles: np.ndarray,
                   next_profile: int) -> bool:
     """No reconfiguration between neighbours of one profile along chain + q_next."""
@@ -142,6 +191,10 @@ def plan_path(solver: IkSolver, request_id: str, poses: np.ndarray, q_start: np.
                             profile_ids)
     if moved:
         log.info("moved %d wrist reconfiguration(s) out of the profiles", moved)
+    lone = drop_lone_reconfigurations(ik, poses, profile_ids)
+    if lone:
+        log.info("%d target(s) reachable only through a reconfiguration inside a profile: "
+                 "left out, each with its reason", lone)
     t_ik = time.perf_counter()
     vias: dict[int, np.ndarray] = {}
     if solver.collision is not None:

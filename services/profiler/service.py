@@ -76,6 +76,9 @@ class ProfilerService:
         self._entries: collections.OrderedDict[str, Entry] = collections.OrderedDict()
         self._failed: collections.OrderedDict[str, None] = collections.OrderedDict()
         self._views: collections.OrderedDict[str, SurveyCloud] = collections.OrderedDict()
+        # fusions waiting for views on the way (a view's cloud and the fuse request travel
+        # on different keys): (deadline, request)
+        self._fusions: list[tuple[float, CaptureRequest]] = []
         self._fused_pub = bus.publisher(self.keys.cloud, PointCloud)
         self._cond = threading.Condition()
 
@@ -100,8 +103,6 @@ class ProfilerService:
     # -- captures on the way
 
     def _on_capture(self, request: CaptureRequest) -> None:
-        if request.role == "view":  # a survey view's cloud is fused, not clustered
-            return
         if request.role == "fuse":
             self._fuse(request)
             return
@@ -121,13 +122,15 @@ class ProfilerService:
                 self._arrived(request_id)
 
     def _arrived(self, request_id: str) -> None:
-        """Its clusters are known now, or will never be: answer who waits for them."""
+        """Its clusters (a survey view: its cloud) are known now, or will never be: answer
+        who waits for them."""
         with self._cond:
             self._coming.pop(request_id, None)
             ready = [r for _, r in self._parked if r.request_id == request_id]
             self._parked = [(d, r) for d, r in self._parked if r.request_id != request_id]
         for request in ready:
             self._on_request(request)
+        self._try_fusions()
 
     def _expire(self) -> None:
         while True:
@@ -140,11 +143,12 @@ class ProfilerService:
                 late = [(d, r) for d, r in self._parked
                         if d <= now or r.request_id not in self._coming]
                 self._parked = [p for p in self._parked if p not in late]
-                due = min([d for d, _ in self._parked] + list(self._coming.values()),
-                          default=now + 1.0)
+                due = min([d for d, _ in self._parked] + list(self._coming.values())
+                          + [d for d, _ in self._fusions], default=now + 1.0)
             for _, request in late:
                 self.admission.refuse(request.request_id, "expired", "no cloud of its "
                                       "capture came before its deadline")
+            self._try_fusions()
             with self._cond:
                 self._cond.wait(max(0.01, min(due - time.monotonic(), 1.0)))
 
@@ -190,11 +194,29 @@ class ProfilerService:
                     len(self._views) > 1
                     and sum(v.nbytes for v in self._views.values()) > VIEWS_BYTES):
                 self._views.popitem(last=False)
+        self._arrived(cloud.request_id)
 
-    def _fuse(self, request: CaptureRequest) -> None:
+    def _try_fusions(self) -> None:
+        """Fuse the parked fusions whose views have all come; fail those past their
+        deadline or waiting for a view that failed."""
+        now = time.monotonic()
+        with self._cond:
+            parked, self._fusions = self._fusions, []
+            waiting = []
+            for deadline, request in parked:
+                missing = [v for v in request.fuse[1:] if v not in self._views]
+                if missing and deadline > now and all(v in self._coming for v in missing):
+                    waiting.append((deadline, request))
+            self._fusions = waiting
+        for deadline, request in parked:
+            if (deadline, request) not in waiting:
+                self._fuse(request, park=False)
+
+    def _fuse(self, request: CaptureRequest, park: bool = True) -> None:
         """A survey's fused cloud (`services.profiler.survey`): the capture `fuse[0]` with
         its surface replaced, cube by cube, by the least noisy of the views `fuse[1:]`;
-        published (label "fused") and clustered under the request's id."""
+        published (label "fused") and clustered under the request's id. A view whose
+        capture is on the way is waited for (`park`), until the request's deadline."""
         rid = request.request_id
         if len(request.fuse) > VIEWS_KEPT + 1:
             self.admission.refuse(rid, "too_large", f"{len(request.fuse)} captures to fuse; "
@@ -205,7 +227,21 @@ class ProfilerService:
         with self._cond:
             entry = self._entries.get(first)
             views = [self._views.get(v) for v in view_ids]
-        missing = [v for v, view in zip(view_ids, views, strict=True) if view is None]
+            missing = [v for v, view in zip(view_ids, views, strict=True) if view is None]
+            if park and entry is not None and missing and all(
+                    v in self._coming for v in missing):
+                if len(self._fusions) < self.config.admission.queue:
+                    deadline = time.monotonic() + (request.deadline_s
+                                                   or self.config.session.step_timeout_s)
+                    self._fusions.append((deadline, request))
+                    self._cond.notify_all()
+                    return
+                busy = len(self._fusions)
+            else:
+                busy = -1
+        if busy >= 0:
+            self.admission.refuse(rid, "busy", f"{busy} fusions already wait for their views")
+            return
         if entry is None or missing:
             lost = ([f"the clusters of capture {first!r}"] if entry is None else []) + \
                 [f"view {v!r}" for v in missing[:5]] + \

@@ -197,11 +197,8 @@ class InspectionSession:
                                        again=lambda: self._profile.put(request))
             plan = self.check_ik(views, record=False)
         except StepFailed as exc:  # nothing to survey: the first capture is profiled
-            log.warning("[survey] no survey views (%s: %s); profiling the first capture",
-                        exc.service, exc.reason)
-            self.summary["survey_skipped"] = exc.reason
-            self._timed("survey", t0)
-            return rid, chosen
+            return self._survey_skipped(f"no survey views ({exc.service}: {exc.reason})",
+                                        t0, rid, chosen)
         reach = np.flatnonzero(plan.reachable)[:cfg.survey.max_views]
         for key, count in (("survey_views", len(plan.q)),  # over auto mode's iterations
                            ("survey_views_reachable", int(plan.reachable.sum()))):
@@ -238,25 +235,27 @@ class InspectionSession:
         if len(reach):  # the path is planned from where the capture was taken, as without
             self.move_to(q=capture_q.tolist(), step="survey")
         if not captured:
-            log.warning("[survey] no view captured; profiling the first capture")
-            self._timed("survey", t0)
-            return rid, chosen
+            return self._survey_skipped("no view captured", t0, rid, chosen)
         fused = f"{rid}-fused"
         capture_began = time.monotonic()
         self._last_capture = m.CaptureRequest(
             request_id=fused, samples=1, camera_id=cfg.camera.camera_id,
             session_id=self.request_id, iteration=iteration, role="fuse",
             fuse=[rid, *captured], deadline_s=cfg.session.step_timeout_s)
-        clusters = self.requests.call("survey", "profiler", m.Clusters, fused,
-                                      lambda: self._capture.put(self._last_capture),
-                                      since=capture_began)
+        try:
+            clusters = self.requests.call("survey", "profiler", m.Clusters, fused,
+                                          lambda: self._capture.put(self._last_capture),
+                                          since=capture_began)
+        except StepFailed as exc:  # the fusion failed: the first capture still stands
+            return self._survey_skipped(f"the fusion failed ({exc.service}: {exc.reason})",
+                                        t0, rid, chosen)
         first_object = self._object_parts[-1][0]
         found = clusters_on(first_object, clusters.points, clusters.labels,
                             cfg.pipeline.eps)
-        if not found:
-            raise StepFailed("survey", "profiler", "the fused cloud has no cluster on the "
-                             f"object chosen in the first capture ({len(clusters.ids)} "
-                             "clusters)")
+        if not found:  # the object cannot be told in the fused cloud: keep the first
+            return self._survey_skipped(f"the fused cloud has no cluster on the object chosen "
+                                        f"in the first capture ({len(clusters.ids)} clusters)",
+                                        t0, rid, chosen)
         on_object = np.isin(clusters.labels, found)
         self._object_parts[-1] = (clusters.points[on_object], clusters.normals[on_object])
         ms = self._timed("survey", t0)
@@ -264,6 +263,14 @@ class InspectionSession:
                     f"{ms / 1e3:.1f} s; object: clusters {found}", 0.38,
                     survey_views=len(captured), selected=found)
         return fused, found
+
+    def _survey_skipped(self, why: str, t0: float, rid: str, chosen: list[int]
+                        ) -> tuple[str, list[int]]:
+        """The first capture profiled after all, reported and in the summary."""
+        self.report("survey", f"{why}; profiling the first capture", 0.38, survey_skipped=why)
+        self.summary["survey_skipped"] = why
+        self._timed("survey", t0)
+        return rid, chosen
 
     def _move_to_target(self, rid: str, plan: m.MotionPlan, i: int, timeout: float,
                         step: str, sweep_from: int = -1) -> m.MotionResult:
@@ -739,7 +746,10 @@ class InspectionSession:
             self.capture(rid, samples, iteration)
             chosen = self.clusters(rid, cluster_ids, interactive and iteration == 0,
                                    capture_began)
-            if cfg.survey.enabled:
+            if cfg.survey.enabled and cfg.camera.backend == "bag":
+                self.summary["survey_skipped"] = ("camera.backend bag plays recorded frames, "
+                                                  "which do not follow the arm")
+            elif cfg.survey.enabled:
                 capture_began = time.monotonic()
                 rid, chosen = self.survey(rid, mode, chosen, samples, iteration)
             targets = self.profiles_and_targets(rid, mode, chosen, iteration, capture_began)

@@ -41,13 +41,14 @@ class TargetsService:
         self._requests = RequestLog("targets", self.bus.publisher(
             self.bus.keys.targets, m.InspectionTargets).put, MAX_SESSIONS,
             refuse=lambda *a: self.admission.refuse(*a))
-        self.admission = self.bus.commands(self.bus.keys.profiles, m.Profiles, self.on_profiles)
+        self.admission = self.bus.commands(self.bus.keys.profiles, m.Profiles, self.on_profiles,
+                                           identity=profiles_identity)
 
     def stop(self) -> None:
         """Subscriptions and publishers close with the bus."""
 
     def on_profiles(self, msg: m.Profiles) -> None:
-        if self._requests.repeated(msg.request_id):
+        if self._requests.repeated(msg.request_id, profiles_identity(msg)):
             return
         t0 = time.perf_counter()
         try:
@@ -74,14 +75,14 @@ class TargetsService:
             iteration=msg.iteration,
             timings_ms={"targets": 1e3 * (t1 - t0), "stitch": 1e3 * (t2 - t1),
                         "total": 1e3 * (time.perf_counter() - t0)})
-        self._requests.answer(msg.request_id, out)
+        self._requests.answer(msg.request_id, out, profiles_identity(msg))
         log.info("%s: %d profile points -> %d new targets, %d in path (%.3f m) in %.1f ms",
                  msg.request_id, counts["profile_points"], counts["targets"], len(targets),
                  out.path_length_m, out.timings_ms["total"])
 
     def _reject(self, msg: m.Profiles, reason: str) -> None:
         self.bus.report_error(self.bus.keys.profiles, reason, msg.request_id)
-        self._requests.forget(msg.request_id)
+        self._requests.forget(msg.request_id, profiles_identity(msg))
 
     def _params(self, overrides: dict) -> TargetParams:
         """The config's target parameters with the request's overrides of them."""
@@ -106,6 +107,13 @@ class TargetsService:
             while len(self._sessions) > MAX_SESSIONS:
                 self._sessions.pop(next(iter(self._sessions)))
             return targets
+
+
+def profiles_identity(msg: m.Profiles) -> str:
+    """What makes profiles the same request: the capture's id names several (the survey's
+    views of a capture are asked with `strategy` and `z_offset` overrides, its profiles
+    without), and only the same ones twice are a repeat."""
+    return repr((msg.request_id, msg.mode, sorted(msg.parameters.items())))
 
 
 def _surface(msg: m.Profiles) -> tuple[np.ndarray, np.ndarray] | None:
