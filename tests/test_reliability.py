@@ -197,7 +197,8 @@ def test_a_router_restart_in_client_mode_is_ridden_out(tmp_path):
             os.kill(pid, signal.SIGKILL)
             thread.join(120)
             status = result.get("status")
-            assert status is not None and status.state == "done", (step, status)
+            assert status is not None and status.state == "done", (
+                step, status and status.message, status)
             print(f"router killed at {step}: the session completed")
             _wait_restarted(stack, bus, "router", pid)
     finally:

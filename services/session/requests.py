@@ -34,6 +34,10 @@ log = logging.getLogger("services.session.controller")
 LOST_SERVICE_S = 15.0
 ARM_QUIET_S = 2.0  # an execution still waits this long after the arm was last seen moving
 BUSY_RETRY_S = 0.2  # a request refused as busy is sent again after this
+# A request not answered this long, its service alive, is sent again: a router restart
+# shorter than the liveliness lease loses it (or its answer) without the service ever
+# being seen gone. The services answer a request they have seen with the same answer.
+REASK_S = 10.0
 SETTLE_WINDOW_S = 0.05  # the settle check's speed: over at least this much of the positions
 INBOX_SIZE = 64  # results nobody took (other clients' sessions, replays) are forgotten
 
@@ -218,6 +222,7 @@ class RequestClient:
         lost_since: float | None = None
         next_check = started + 0.5
         next_heartbeat = started + 5.0
+        reask_at = started + REASK_S
         retry_at: float | None = None
         while True:
             if self.cancelled.is_set():
@@ -235,6 +240,12 @@ class RequestClient:
             if retry_at is not None and now >= retry_at:
                 retry_at = None
                 again()
+            if now >= reask_at:
+                reask_at = now + REASK_S
+                if not while_moving and service in self.bus.alive_services():
+                    log.info("[%s] no answer from %s in %.0f s; asking again", step, service,
+                             REASK_S)
+                    again()
             if now >= next_heartbeat:  # long steps (execution) still show progress
                 next_heartbeat = now + 5.0
                 self._report(step, f"waiting for {service} ({now - started:.0f} s)", progress)
