@@ -145,6 +145,12 @@ def test_a_survey_through_the_sampler_and_the_profiler(make_bus, router):
                                fuse=["c1", "c1-view-99"]))
     error = seen.wait("error")[0]
     assert error.request_id == "c1-lost" and "c1-view-99" in error.reason
+    # a fusion of more views than the profiler keeps is refused by size, naming it
+    capture.put(CaptureRequest(request_id="c1-huge", samples=1, role="fuse",
+                               fuse=["c1", *[f"v{i}" for i in range(600)]]))
+    huge = seen.wait("error", 2)[1]
+    assert huge.request_id == "c1-huge" and huge.refused == "too_large", huge
+    assert "601 captures to fuse" in huge.reason
 
 
 def test_a_survey_with_no_reachable_view_profiles_the_first_capture(stack_factory):

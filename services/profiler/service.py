@@ -183,10 +183,11 @@ class ProfilerService:
     # -- surveys
 
     def _keep_view(self, cloud: PointCloud) -> None:
+        axis = (cloud.view_axis if cloud.view_axis is not None
+                else cloud.points.mean(axis=0) - cloud.viewpoint)
         view = SurveyCloud(cloud.points, np.ones(len(cloud.points), np.float32)
                            if cloud.weights is None else cloud.weights, cloud.viewpoint,
-                           cloud.view_axis if cloud.view_axis is not None
-                           else cloud.points.mean(axis=0) - cloud.viewpoint)
+                           axis / np.linalg.norm(axis))  # unit: depths are taken along it
         with self._cond:
             self._views[cloud.request_id] = view
             self._views.move_to_end(cloud.request_id)

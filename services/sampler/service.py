@@ -45,10 +45,11 @@ class SamplerService:
         self._wanted: tuple[str, int] | None = None
         self.captures = 0
         # A capture asked for again (its cloud lost) gets the same cloud, not new frames.
-        self._captures = RequestLog("sampler", bus.publisher(self.keys.cloud, PointCloud).put,
-                                    CLOUDS_KEPT, refuse=lambda *a: self.admission.refuse(*a))
-        self._views = RequestLog("sampler", bus.publisher(self.keys.cloud, PointCloud).put,
-                                 VIEWS_KEPT, refuse=lambda *a: self.admission.refuse(*a))
+        clouds = bus.publisher(self.keys.cloud, PointCloud).put
+        self._captures = RequestLog("sampler", clouds, CLOUDS_KEPT,
+                                    refuse=lambda *a: self.admission.refuse(*a))
+        self._views = RequestLog("sampler", clouds, VIEWS_KEPT,
+                                 refuse=lambda *a: self.admission.refuse(*a))
         self.admission: Admission | None = None
         # Every frame a capture merges, tagged with the capture: a recording then holds the
         # exact inputs of each cloud (the camera stream holds other frames than the query's).
