@@ -151,3 +151,20 @@ def stack_factory(tmp_path: Path):
     yield start
     for stack in started:
         stack.stop()
+
+
+_EXIT_STATUS: list[int] = []
+
+
+def pytest_sessionfinish(session, exitstatus) -> None:
+    _EXIT_STATUS.append(int(exitstatus))
+
+
+def pytest_unconfigure(config) -> None:
+    """End the process once pytest has reported: since the survey (558dd5b) a whole-suite
+    run prints its summary and then never exits (a thread some test leaves behind, not yet
+    found), which would hold CI until its time limit."""
+    if _EXIT_STATUS:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(_EXIT_STATUS[0])
