@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from common.config import NoiseConfig, load_config
-from common.messages import CaptureRequest, MessageError, PointCloud
+from common.messages import CaptureRequest, Clusters, MessageError, PointCloud, ProfileRequest
 from common.scene import load_scene
 from services.evaluation.pipeline import Evaluator
 from services.profiler.pipeline import process_cloud
@@ -115,10 +115,21 @@ def test_a_survey_through_the_sampler_and_the_profiler(make_bus, router):
         yield from frames[request.request_id][:request.samples]
 
     camera.queryable(camera.keys.camera_frames_query("d435"), CaptureRequest, answer)
-    start_services(make_bus, config)
+    _, profiler = start_services(make_bus, config)
+    held_when_published: list[bool] = []
+    publish = profiler._clusters_pub.put
+
+    def put(clusters: Clusters) -> None:  # a profile request sent on them finds them held
+        held_when_published.append(clusters.request_id in profiler._entries)
+        publish(clusters)
+
+    profiler._clusters_pub.put = put
     session = make_bus("session", config)
     seen = Collector(session)
     capture = session.publisher(session.keys.capture, CaptureRequest)
+    request = session.publisher(session.keys.profile_request, ProfileRequest)
+    session.subscribe(session.keys.clusters, Clusters, lambda c: c.request_id == "c1-fused"
+                      and request.put(ProfileRequest(request_id="c1-fused", mode="multi-x")))
     time.sleep(0.3)
     capture.put(CaptureRequest(request_id="c1", samples=1))
     clusters = seen.wait("clusters")[0]
@@ -134,6 +145,8 @@ def test_a_survey_through_the_sampler_and_the_profiler(make_bus, router):
     fused = seen.wait("clusters", 2)[1]
     assert fused.request_id == "c1-fused"
     assert {c.request_id for c in seen.items["clusters"]} == {"c1", "c1-fused"}
+    assert held_when_published == [True, True]
+    assert seen.wait("profiles")[0].request_id == "c1-fused"  # asked the moment they came
     assert any(c.label == "fused" and c.weights is not None for c in seen.items["cloud"])
     before = np.isin(clusters.labels, clusters.selected)
     after = np.isin(fused.labels, clusters_on(clusters.points[before], fused.points,

@@ -271,23 +271,20 @@ class ProfilerService:
         self._clustered(fused)
 
     def cluster(self, cloud: PointCloud, params: PipelineConfig) -> Entry:
+        """Cluster `cloud`; the caller `_store`s the entry, which publishes its clusters."""
         t0 = time.perf_counter()
         hook = self._hook(cloud) if params.debug else None
         result = process_cloud(cloud.points, cloud.viewpoint, cloud.view_axis, params, hook,
                                cloud.weights, visible=cloud.label == "fused")
         s = result.summary
-        self._clusters_pub.put(Clusters(
-            request_id=cloud.request_id, points=result.points, normals=result.normals,
-            labels=result.labels, ids=s.ids, sizes=s.sizes, centroids=s.centroids,
-            extents=s.extents, selected=result.selected, viewpoint=result.viewpoint,
-            session_id=cloud.session_id, iteration=cloud.iteration,
-            timings_ms={k: round(v, 3) for k, v in result.timings.items()}))
         log.info("cloud %s: %d points -> %d voxels, %d clusters of sizes %s, selected %s "
                  "in %.1f ms", cloud.request_id, len(cloud.points), len(result.points),
                  len(s.ids), s.sizes.tolist(), result.selected, (time.perf_counter() - t0) * 1e3)
         return Entry(cloud=cloud, params=params, result=result)
 
     def _store(self, entry: Entry) -> None:
+        """Keep the entry, then publish its clusters: a profile request sent on them
+        finds them held (a fused cloud's id is never `_coming`, so nothing parks it)."""
         with self._cond:
             rid = entry.cloud.request_id
             self._entries[rid] = entry
@@ -298,6 +295,14 @@ class ProfilerService:
                     or sum(e.nbytes for e in self._entries.values()) > KEEP_BYTES):
                 self._evict()
             self._cond.notify_all()
+        cloud, result = entry.cloud, entry.result
+        s = result.summary
+        self._clusters_pub.put(Clusters(
+            request_id=cloud.request_id, points=result.points, normals=result.normals,
+            labels=result.labels, ids=s.ids, sizes=s.sizes, centroids=s.centroids,
+            extents=s.extents, selected=result.selected, viewpoint=result.viewpoint,
+            session_id=cloud.session_id, iteration=cloud.iteration,
+            timings_ms={k: round(v, 3) for k, v in result.timings.items()}))
 
     def _evict(self) -> None:
         """Forget the oldest clusters of the session holding the most: one client's
