@@ -277,6 +277,10 @@ def test_pipeline_errors_are_perception_errors():
     profiles, timings = profile(result, "multi-y", [0], params)
     # 40 or 41 slabs across y; the border slabs lie along the edge and are left out
     assert len(profiles) in (38, 39) and set(timings) == {"object", "slices", "profiles"}
+    # a patch 1.5 cm square is all edge: no profile is left, and the error says why
+    patch = process_cloud(sheet(nx=3, ny=3), VIEW, np.array([0, 0, -1.0]), params)
+    with pytest.raises(PerceptionError, match="runs along the object's edge"):
+        profile(patch, "centre-y", [0], params)
 
 
 def test_points_behind_the_surface_are_hidden_and_visible_ones_kept():

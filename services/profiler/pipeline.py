@@ -11,7 +11,7 @@ from scipy.spatial import cKDTree
 from common.config import PipelineConfig
 from common.pipeline import PerceptionError, Pipeline, Stage, StageHook, Timings
 from services.profiler import stages
-from services.profiler.profiles import Profile, make_profiles
+from services.profiler.profiles import Profile, ProfileError, make_profiles
 
 
 @dataclass
@@ -201,6 +201,12 @@ def _edges(s: ProfileState) -> None:
         if (~on_edge).sum() >= 2 and on_edge.mean() <= 0.5:
             kept.append(dataclasses.replace(p, points=p.points[~on_edge],
                                             normals=p.normals[~on_edge]))
+    if not kept:
+        raise ProfileError(f"every one of the {len(s.profiles)} profile(s) runs along the "
+                           f"object's edge ({s.edge_points} of "
+                           f"{sum(len(p.points) for p in s.profiles)} points on it): the "
+                           "object is too small or too thin for its spacing "
+                           f"({s.params.spacing} m)")
     s.profiles = kept
 
 

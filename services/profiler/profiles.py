@@ -39,6 +39,8 @@ import numpy as np
 from scipy.sparse.csgraph import dijkstra, minimum_spanning_tree
 from scipy.spatial.distance import cdist
 
+from common.pipeline import PerceptionError
+
 AXES = {"x": 0, "y": 1}
 MODES = ("centre-x", "centre-y", "multi-x", "multi-y", "specific-x:I,J,...",
          "specific-y:I,J,...", "auto")
@@ -46,7 +48,7 @@ SMOOTHING = 3  # points in the moving average along a section before resampling
 _MODE = re.compile(r"^(centre|multi)-([xy])$|^specific-([xy]):(\d+(?:,\d+)*)$|^auto$")
 
 
-class ProfileError(ValueError):
+class ProfileError(PerceptionError):
     """A mode that does not parse, a slice that does not exist, a profile too short."""
 
 
