@@ -91,6 +91,17 @@ def test_camera_service_streams_follows_joints_and_answers_captures(make_bus, po
         assert wait_until(lambda: len(frames) > n1 + 5, timeout=10)
         assert np.allclose(frames[-1].T_world_camera, want, atol=1e-6)
 
+        # a capture asked for right after the arm moved has only frames rendered since:
+        # none posed where the arm was
+        for name in ("front_med", "down_med", "front_low"):
+            q = np.array(config.start_poses[name].joints)
+            pub.put(JointState(seq=3, names=list(ARM_JOINTS), position=q, velocity=np.zeros(7)))
+            got = bus.query(keys.camera_frames_query("d435"),
+                            CaptureRequest(request_id=f"cap-{name}", samples=1), RgbdFrame,
+                            timeout=20)
+            np.testing.assert_allclose(got[0].T_world_camera, model.fk(q, CAMERA_FRAME),
+                                       atol=1e-6, err_msg=name)
+
         # too many samples is refused with a reason
         with pytest.raises(BusError, match="samples"):
             bus.query(keys.camera_frames_query("d435"),

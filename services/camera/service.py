@@ -108,6 +108,9 @@ class _Capture:
     samples: int
     frames: queue.SimpleQueue[RgbdFrame] = field(default_factory=queue.SimpleQueue)
     delivered: int = 0
+    # time.monotonic() when asked: a frame whose render began earlier may show the arm
+    # still on its way to where the capture was asked for
+    since: float = field(default_factory=time.monotonic)
 
 
 class CameraService:
@@ -177,9 +180,11 @@ class CameraService:
         log.info("capture %s: %d frames, seq %d..%d", request.request_id, request.samples,
                  first, frame.seq)
 
-    def _deliver(self, frame: RgbdFrame) -> None:
+    def _deliver(self, frame: RgbdFrame, began: float) -> None:
         with self._captures_lock:
             for capture in list(self._captures):
+                if capture.since > began:
+                    continue
                 capture.frames.put(frame)
                 capture.delivered += 1
                 if capture.delivered >= capture.samples:
@@ -209,7 +214,7 @@ class CameraService:
                                     time.time() - stamp, self.fps)
                     start = time.time() - seq * period
                     stamp = start + seq * period
-            t0 = time.perf_counter()
+            t0, began = time.perf_counter(), time.monotonic()
             try:
                 frame = (self.backend.render(self.q, seq=seq, joints_at=self.joints.at)
                          if paced else self.backend.render(self.q, seq=seq, stamp=stamp))
@@ -223,7 +228,7 @@ class CameraService:
             render_ms.append((time.perf_counter() - t0) * 1e3)
             self._frame_pub.put(frame)
             self.frames_published += 1
-            self._deliver(frame)
+            self._deliver(frame, began)
             seq += 1
             now = time.monotonic()
             if now - last_info >= 1.0:

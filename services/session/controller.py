@@ -115,6 +115,12 @@ class InspectionSession:
 
     def capture(self, rid: str, samples: int, iteration: int) -> m.PointCloud:
         t0 = time.perf_counter()
+        # the motion's result may come before the camera's frames show its end: a frame
+        # posed mid-move sees the object from elsewhere
+        _, why = self.inbox.settled(self.config.shots.settle_velocity_rad_s,
+                                    self.config.shots.settle_timeout_s)
+        if why:
+            log.warning("[capture] %s; capturing anyway", why)
         self.report("capture", f"capturing {samples} frame(s)", 0.15)
         self._last_capture = m.CaptureRequest(
             request_id=rid, samples=samples, camera_id=self.config.camera.camera_id,
