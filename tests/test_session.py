@@ -224,3 +224,42 @@ def test_the_arm_is_settled_by_its_positions_not_a_stale_reported_velocity(make_
     publish(moving, 0.0, now + 1.0 + 0.01 * np.arange(15))
     state, why = inbox.settled(0.01, 0.2)
     assert state is None and "0.100 rad/s over its positions" in why, why
+
+
+def test_a_lost_session_command_is_sent_again_and_runs_once(make_bus, router, tmp_path):
+    """A client that hears nothing of its session sends the command again (the first may
+    have been lost to a router restart); the session service runs a command it has seen
+    once, answering a repeat with its last status."""
+    from services.session.client import run_session
+
+    session = SessionService(make_bus("session"), router)
+    session.start()
+    runs: list[str] = []
+    run = session._run
+    session._run = lambda cmd: (runs.append(cmd.request_id), run(cmd))
+    client = make_bus("client")
+    publisher = client.publisher
+    dropped: list[m.Message] = []
+
+    def lossy_publisher(key: str, cls: type[m.Message], **kwargs):
+        pub = publisher(key, cls, **kwargs)
+        if key == client.keys.session_command:
+            put = pub.put
+            pub.put = lambda msg: dropped.append(msg) if not dropped else put(msg)
+        return pub
+
+    client.publisher = lossy_publisher
+    missing = tmp_path / "missing.npz"
+    args = {"path": str(missing), "yes": True}
+    final = run_session(client, "replay", args, timeout=30, echo=lambda s: None)
+    assert [d.command for d in dropped] == ["replay"]  # the first command never went out
+    assert final.state == "failed" and "missing.npz" in final.message
+    assert runs == [final.request_id]
+    statuses: list[m.SessionStatus] = []
+    client.subscribe(client.keys.session_status, m.SessionStatus, statuses.append)
+    time.sleep(0.3)
+    publisher(client.keys.session_command, m.SessionCommand).put(
+        m.SessionCommand(request_id=final.request_id, command="replay", args=args))
+    assert wait_until(lambda: final in statuses, 5)
+    assert runs == [final.request_id]  # answered, not run again
+    session.stop()

@@ -154,7 +154,9 @@ def run_session(bus: Bus, command: str, args: dict[str, Any], timeout: float,
                 raise TimeoutError(f"no session progress within {timeout:.0f} s")
             if now - last_news > STATUS_POLL_S:  # a status may have been lost: ask for the last
                 last_news = now
-                commands.put(m.SessionCommand(request_id=request_id, command="status"))
+                # none yet: the command itself may have been lost; the session runs it once
+                commands.put(m.SessionCommand(request_id=request_id, command="status")
+                             if statuses else last_sent)
             if now > next_check:  # gone, or the router is restarting: allow it to return
                 next_check = now + 0.5
                 if "session" in bus.alive_services():

@@ -36,7 +36,8 @@ ARM_QUIET_S = 2.0  # an execution still waits this long after the arm was last s
 BUSY_RETRY_S = 0.2  # a request refused as busy is sent again after this
 # A request not answered this long, its service alive, is sent again: a router restart
 # shorter than the liveliness lease loses it (or its answer) without the service ever
-# being seen gone. The services answer a request they have seen with the same answer.
+# being seen gone. The services answer a request they have seen with the same answer (a
+# motion still under way: refused as a duplicate, which the wait skips).
 REASK_S = 10.0
 SETTLE_WINDOW_S = 0.05  # the settle check's speed: over at least this much of the positions
 INBOX_SIZE = 64  # results nobody took (other clients' sessions, replays) are forgotten
@@ -242,7 +243,8 @@ class RequestClient:
                 again()
             if now >= reask_at:
                 reask_at = now + REASK_S
-                if not while_moving and service in self.bus.alive_services():
+                if (service in self.bus.alive_services()
+                        and not self.bus.started_since(service, since)):
                     log.info("[%s] no answer from %s in %.0f s; asking again", step, service,
                              REASK_S)
                     again()

@@ -32,6 +32,9 @@ class SessionService:
         # The last status of recent sessions: a client that lost some (a router restart)
         # asks for it again with the "status" command.
         self._last: collections.OrderedDict[str, m.SessionStatus] = collections.OrderedDict()
+        # Sessions started, by request id: a client that heard nothing sends its command
+        # again (the first may have been lost), which must not start the session twice.
+        self._started: collections.OrderedDict[str, None] = collections.OrderedDict()
 
     def start(self) -> None:
         self.bus.track_alive()
@@ -81,10 +84,18 @@ class SessionService:
                                   "(inspect, replay, answer, cancel, status)", cmd.request_id)
             return
         with self._lock:
+            if cmd.request_id in self._started:  # sent again, its statuses lost: not rerun
+                last = self._last.get(cmd.request_id)
+                if last is not None:
+                    self._status_pub.put(last)
+                return
             if self._running is not None and self._running.is_alive():
                 self.bus.report_error(self.bus.keys.session_command,
                                       "a session is already running", cmd.request_id)
                 return
+            self._started[cmd.request_id] = None
+            while len(self._started) > STATUSES_KEPT:
+                self._started.popitem(last=False)
             self._cancelled.clear()
             self._running = threading.Thread(target=self._run, args=(cmd,), daemon=True,
                                              name=f"session-{cmd.request_id}")
