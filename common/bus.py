@@ -17,6 +17,7 @@ for refusing an oversized payload by name without decoding it.
 from __future__ import annotations
 
 import collections
+import contextlib
 import logging
 import os
 import threading
@@ -515,7 +516,8 @@ def close_session(session: zenoh.Session, token: Any, who: str, timeout: float) 
     def _close() -> None:
         try:
             if token is not None:
-                token.undeclare()
+                with contextlib.suppress(zenoh.ZError):  # undeclared already: close anyway
+                    token.undeclare()
             session.close()
         finally:
             done.set()

@@ -125,6 +125,7 @@ def stack_factory(tmp_path: Path):
     from services.session.up import Stack, bus_env_for, load_compose, select
 
     started: list[Stack] = []
+    buses: list[Bus] = []
 
     def start(scene: str, extra: dict[str, str] | None = None):
         port = free_port()
@@ -141,6 +142,7 @@ def stack_factory(tmp_path: Path):
         stack.start()
         started.append(stack)
         bus = Bus(config, "test")
+        buses.append(bus)
         missing = set(stack.services)
         deadline = time.monotonic() + 120
         while missing and time.monotonic() < deadline:
@@ -149,6 +151,8 @@ def stack_factory(tmp_path: Path):
         return stack, bus
 
     yield start
+    for bus in buses:  # an open session keeps a thread of Zenoh's that blocks the exit
+        bus.close()
     for stack in started:
         stack.stop()
 
@@ -160,11 +164,26 @@ def pytest_sessionfinish(session, exitstatus) -> None:
     _EXIT_STATUS.append(int(exitstatus))
 
 
+def _report_lingering_threads() -> None:
+    """Name the threads that would keep the process from exiting (non-daemon ones, which
+    include executor workers), with where each stands: the trail to the leak."""
+    import traceback
+
+    frames = sys._current_frames()
+    for thread in threading.enumerate():
+        if thread.daemon or thread is threading.main_thread():
+            continue
+        stack = "".join(traceback.format_stack(frames[thread.ident])[-4:]) \
+            if thread.ident in frames else ""
+        print(f"lingering thread {thread.name}:\n{stack}", file=sys.stderr)
+
+
 def pytest_unconfigure(config) -> None:
     """End the process once pytest has reported: since the survey (558dd5b) a whole-suite
     run prints its summary and then never exits (a thread some test leaves behind, not yet
     found), which would hold CI until its time limit."""
     if _EXIT_STATUS:
+        _report_lingering_threads()
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(_EXIT_STATUS[0])
