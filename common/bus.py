@@ -298,6 +298,7 @@ class Bus:
                            f"{', '.join(bus.connect) or '-'}; is the router running?): "
                            f"{str(exc).split(' at /')[0]}") from None
         self._closables: list[Any] = []
+        self._closed = False
         self.instance = new_instance_id()
         self.sender = f"{service}/{self.instance}"
         self._limits = adm.payload_limits(config)
@@ -478,6 +479,10 @@ class Bus:
             time.sleep(0.1)
 
     def close(self, timeout: float = 2.0) -> None:
+        """Undeclare everything and close the session; closing again does nothing."""
+        if self._closed:
+            return
+        self._closed = True
         for item in reversed(self._closables):
             try:
                 item.undeclare()

@@ -118,10 +118,12 @@ def test_a_restart_between_two_looks_is_a_new_process(make_bus, router):
     watcher.track_alive()
     first = Bus(router, "motion")
     first.announce()
+    first.track_alive()
     assert wait_until(lambda: "motion" in watcher.alive_services(), 5)
     before = time.monotonic()
     assert not watcher.started_since("motion", before)
     first.close()
+    first.close()  # closing again (a test and its fixture both close) does nothing
     second = Bus(router, "motion")  # back before anyone looked again
     second.announce()
     try:
