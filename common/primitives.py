@@ -166,3 +166,86 @@ def bench(length: float, depth: float, height: float, seat: float,
             post.translate((sx * (length / 2 - leg / 2), sy * (depth / 2 - leg / 2), leg_h / 2))
             parts.append(post)
     return merge(parts)
+
+
+def ellipsoid(semi_axes: Sequence[float], n: int) -> o3d.geometry.TriangleMesh:
+    """An ellipsoid with semi-axes (a, b, c) along x, y, z, centred: a unit sphere of
+    resolution `n` stretched."""
+    mesh = o3d.geometry.TriangleMesh.create_sphere(1.0, resolution=n)
+    mesh.vertices = o3d.utility.Vector3dVector(np.asarray(mesh.vertices)
+                                               * np.asarray(semi_axes, float))
+    return mesh
+
+
+def pyramid(base: float, height: float) -> o3d.geometry.TriangleMesh:
+    """A square pyramid: base `base` wide on the local xy plane, centred, apex at
+    `height` on +z."""
+    h = base / 2
+    v = np.array([[-h, -h, 0], [h, -h, 0], [h, h, 0], [-h, h, 0], [0, 0, height]])
+    triangles = np.array([[0, 2, 1], [0, 3, 2], [0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]])
+    return outward(from_arrays(v, triangles))
+
+
+def extruded_profile(xs: np.ndarray, zs: np.ndarray, width: float) -> o3d.geometry.TriangleMesh:
+    """A solid whose section is the profile z(x) >= 0 (vertices xs, zs; a repeated x is
+    a vertical step) above the local xy plane, extruded over `width` along y, centred in
+    y; its ends are closed, its bottom is left open (it rests on something)."""
+    xs, zs = np.asarray(xs, float), np.asarray(zs, float)
+    xs = np.concatenate([[xs[0]], xs, [xs[-1]]])  # down to the base at both ends
+    zs = np.concatenate([[0.0], zs, [0.0]])
+    top = grid(xs, np.array([-width / 2, width / 2]), np.repeat(zs[:, None], 2, axis=1))
+    n = len(xs)
+    # each end: a strip of quads between the profile and the base
+    ends = []
+    for y, flip in ((-width / 2, True), (width / 2, False)):
+        v = np.concatenate([np.stack([xs, np.full(n, y), zs], 1),
+                            np.stack([xs, np.full(n, y), np.zeros(n)], 1)])
+        i = np.arange(n - 1)
+        quads = np.concatenate([np.stack([i, i + 1, n + i + 1], 1),
+                                np.stack([i, n + i + 1, n + i], 1)])
+        ends.append(from_arrays(v, quads[:, ::-1] if flip else quads))
+    mesh = merge([top, *ends])
+    v, t = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+    area = np.linalg.norm(np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]]), axis=1)
+    return from_arrays(v, t[area > 1e-12])  # a riser's end strip has no area
+
+
+def stepped_block(size: Sequence[float], steps: int) -> o3d.geometry.TriangleMesh:
+    """A staircase block: `steps` equal steps rising along x to the full height, length
+    sx along x, width sy along y, height sz; centred in x and y, on the local xy plane."""
+    sx, sy, sz = size
+    edges = np.linspace(-sx / 2, sx / 2, steps + 1)
+    heights = sz * np.arange(1, steps + 1) / steps
+    xs = np.repeat(edges, 2)[1:-1]  # each inner edge twice: a riser
+    zs = np.repeat(heights, 2)
+    return extruded_profile(xs, zs, sy)
+
+
+def pipe_elbow(radius: float, bend_radius: float, angle_deg: float, n: int,
+               straight: float = 0.0) -> o3d.geometry.TriangleMesh:
+    """A pipe bend: a tube of `radius` along an arc of `bend_radius` through `angle_deg`
+    in the local xy plane (centred on the origin, starting on +x heading +y), with a
+    straight run of `straight` at each end; open ends."""
+    angle = math.radians(angle_deg)
+    arc = max(2, int(math.ceil(n * angle / (2 * np.pi))) + 1)
+    t = np.linspace(0.0, angle, arc)
+    centres = np.stack([bend_radius * np.cos(t), bend_radius * np.sin(t), np.zeros(arc)], 1)
+    tangents = np.stack([-np.sin(t), np.cos(t), np.zeros(arc)], 1)
+    if straight > 0:
+        first, last = centres[0] - straight * tangents[0], centres[-1] + straight * tangents[-1]
+        centres = np.concatenate([[first], centres, [last]])
+        tangents = np.concatenate([[tangents[0]], tangents, [tangents[-1]]])
+    outwards = np.cross(tangents, [0.0, 0.0, 1.0])  # in-plane, away from the bend's centre
+    around = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
+    ring = (np.cos(around)[None, :, None] * outwards[:, None, :]
+            + np.sin(around)[None, :, None] * np.array([0.0, 0.0, 1.0]))
+    vertices = (centres[:, None, :] + radius * ring).reshape(-1, 3)
+    rows = len(centres)
+    i, j = np.meshgrid(np.arange(rows - 1), np.arange(n), indexing="ij")
+    a, b = i * n + j, i * n + (j + 1) % n
+    c, d = (i + 1) * n + (j + 1) % n, (i + 1) * n + j
+    # wound so that the normals point away from the tube's axis (an open tube has no
+    # volume to orient by)
+    triangles = np.concatenate([np.stack([a, c, b], -1).reshape(-1, 3),
+                                np.stack([a, d, c], -1).reshape(-1, 3)])
+    return from_arrays(vertices, triangles)

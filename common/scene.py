@@ -370,6 +370,28 @@ def _bench(s: _Spec) -> o3d.geometry.TriangleMesh:
     return primitives.bench(length, depth, height, seat, leg)
 
 
+def _ellipsoid(s: _Spec) -> o3d.geometry.TriangleMesh:
+    return primitives.ellipsoid(s.vector("semi_axes", 3), s.integer("resolution", 64, 8, 512))
+
+
+def _pyramid(s: _Spec) -> o3d.geometry.TriangleMesh:
+    return primitives.pyramid(s.number("base"), s.number("height"))
+
+
+def _stepped_block(s: _Spec) -> o3d.geometry.TriangleMesh:
+    return primitives.stepped_block(s.vector("size", 3), s.integer("steps", 3, 1, 100))
+
+
+def _pipe_elbow(s: _Spec) -> o3d.geometry.TriangleMesh:
+    radius, bend = s.number("radius"), s.number("bend_radius")
+    if bend <= radius:
+        raise s.error("bend_radius", f"{bend} is not above the radius {radius}: the tube "
+                                     "would cut through itself")
+    return primitives.pipe_elbow(radius, bend, s.number("angle_deg", 90.0, lo=1.0, hi=359.0),
+                                 s.integer("resolution", 64, 8, 1024),
+                                 s.number("straight", 0.0, positive=False, lo=0.0, hi=5.0))
+
+
 def _charuco(s: _Spec) -> o3d.geometry.TriangleMesh:
     s.used.add("squares")
     squares = s.spec.get("squares", [7, 5])
@@ -407,6 +429,10 @@ PRIMITIVES: dict[str, Callable[[_Spec], o3d.geometry.TriangleMesh]] = {
     "aerofoil": _aerofoil,
     "suction_roll": _suction_roll,
     "bench": _bench,
+    "ellipsoid": _ellipsoid,
+    "pyramid": _pyramid,
+    "stepped_block": _stepped_block,
+    "pipe_elbow": _pipe_elbow,
     "charuco": _charuco,
 }
 

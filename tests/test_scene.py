@@ -12,7 +12,7 @@ from common.primitives import naca4, signed_volume
 from common.scene import PRIMITIVES, SCENES_DIR, SceneError, load_scene, parse_scene, scene_names
 
 SHIPPED = ("default", "strobe_sheet", "suction_roll", "bench", "wave_sheet", "sphere",
-           "distractor", "car")
+           "distractor", "car", "pipe", "pipe_elbow", "stepped_block", "pyramids", "hull")
 
 
 def test_every_shipped_scene_loads_with_an_inspected_object():
@@ -62,12 +62,42 @@ def test_naca_section_thickness_and_camber():
 def test_closed_primitives_have_outward_normals():
     for kind, extra in (("aerofoil", {"chord": 0.3, "span": 0.2}),
                         ("suction_roll", {"inner_radius": 0.5, "length": 1.0}),
-                        ("box", {"size": [0.1, 0.2, 0.3]})):
+                        ("box", {"size": [0.1, 0.2, 0.3]}),
+                        ("ellipsoid", {"semi_axes": [0.3, 0.1, 0.05]}),
+                        ("pyramid", {"base": 0.1, "height": 0.08}),
+                        ("stepped_block", {"size": [0.24, 0.18, 0.12], "steps": 3})):
         scene = parse_scene({"objects": [{"primitive": kind, **extra}], "ground": False},
                             Path("inline.yaml"))
         assert signed_volume(scene.object_mesh()) > 0, kind
     assert {"box", "cylinder", "sphere", "plane", "inclined_plane", "wave_sheet", "aerofoil",
-            "suction_roll", "bench"} <= set(PRIMITIVES)
+            "suction_roll", "bench", "ellipsoid", "pyramid", "stepped_block",
+            "pipe_elbow"} <= set(PRIMITIVES)
+
+
+def test_solids_hold_their_volume_and_the_elbow_faces_away_from_its_axis():
+    def mesh(spec: dict):
+        return parse_scene({"objects": [spec], "ground": False}, Path("inline.yaml")).object_mesh()
+
+    # steps of 0.04, 0.08, 0.12 m over thirds of 0.24 m, 0.18 m wide (its open bottom
+    # adds nothing to the signed volume)
+    steps = mesh({"primitive": "stepped_block", "size": [0.24, 0.18, 0.12], "steps": 3})
+    assert signed_volume(steps) == pytest.approx(0.08 * 0.18 * (0.04 + 0.08 + 0.12))
+    assert signed_volume(mesh({"primitive": "pyramid", "base": 0.1, "height": 0.09})) == \
+        pytest.approx(0.1 ** 2 * 0.09 / 3)
+    ellipsoid = mesh({"primitive": "ellipsoid", "semi_axes": [0.3, 0.1, 0.05]})
+    assert signed_volume(ellipsoid) == pytest.approx(4 / 3 * np.pi * 0.3 * 0.1 * 0.05, rel=0.01)
+    elbow = mesh({"primitive": "pipe_elbow", "radius": 0.05, "bend_radius": 0.15,
+                  "angle_deg": 90})
+    elbow.compute_triangle_normals()
+    v, t = np.asarray(elbow.vertices), np.asarray(elbow.triangles)
+    centre = v[t].mean(axis=1)
+    angle = np.clip(np.arctan2(centre[:, 1], centre[:, 0]), 0.0, np.pi / 2)
+    axis = np.stack([0.15 * np.cos(angle), 0.15 * np.sin(angle), np.zeros(len(t))], 1)
+    radial = centre - axis
+    assert np.linalg.norm(radial, axis=1) == pytest.approx(0.05, abs=0.002)
+    assert (np.einsum("ij,ij->i", np.asarray(elbow.triangle_normals), radial) > 0).all()
+    with pytest.raises(SceneError, match="bend_radius"):
+        mesh({"primitive": "pipe_elbow", "radius": 0.05, "bend_radius": 0.04})
 
 
 def _write(tmp_path: Path, text: str) -> Path:
