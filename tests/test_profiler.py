@@ -390,3 +390,33 @@ def test_a_single_tilted_normal_along_a_profile_goes_and_a_crease_stays():
     out = median_along(normals)
     assert np.allclose(out[:6], up) and np.allclose(out[6:], side / np.linalg.norm(side))
     assert np.allclose(median_along(normals[:2]), normals[:2])  # too short to filter
+
+
+def test_an_object_s_foot_below_trim_base_stays_and_the_floor_s_noise_goes():
+    """A 3 cm high block on a noisy floor (5 mm): below trim_base (5 cm) it is kept, as it
+    joins the post on it that rises above trim_base; floor returns as high as the block,
+    away from it, go."""
+    rng = np.random.default_rng(0)
+    x, y = np.meshgrid(np.arange(0.2, 0.7, 0.005), np.arange(-0.25, 0.25, 0.005))
+    floor = np.stack([x.ravel(), y.ravel(), rng.normal(0.0, 0.005, x.size)], axis=1)
+    floor = floor[(np.abs(floor[:, 0] - 0.45) > 0.12) | (np.abs(floor[:, 1]) > 0.12)]
+    outliers = floor[rng.choice(len(floor), 20, replace=False)] * [1, 1, 0] + [0, 0, 0.03]
+    a, b = np.meshgrid(np.arange(-0.1, 0.1, 0.005), np.arange(-0.1, 0.1, 0.005))
+    block = np.stack([a.ravel() + 0.45, b.ravel(), np.full(a.size, 0.03)], axis=1)
+    disc = block[np.linalg.norm(block[:, :2] - [0.45, 0.0], axis=1) < 0.03]
+    post = np.concatenate([disc + [0, 0, dz] for dz in np.arange(0.01, 0.07, 0.01)])
+    cloud = np.concatenate([floor, outliers, block, post])
+    result = process_cloud(cloud, VIEW, np.array([0, 0, -1.0]), PipelineConfig())
+    kept = result.points
+    on_block = (np.abs(kept[:, 0] - 0.45) < 0.1) & (np.abs(kept[:, 1]) < 0.1)
+    assert np.isclose(kept[on_block, 2], 0.03, atol=0.005).sum() > 300  # the block's top
+    assert on_block.all()  # none of the floor's outliers at the block's height
+
+
+def test_grown_from_follows_chains_of_candidates_only():
+    points = np.array([[0.0, 0, 0], [0.01, 0, 0], [0.02, 0, 0], [0.05, 0, 0], [0.06, 0, 0]])
+    seeds = np.array([True, False, False, False, False])
+    candidates = ~seeds
+    assert stages.grown_from(points, seeds, candidates, 0.015).tolist() == \
+        [False, True, True, False, False]
+    assert not stages.grown_from(points, seeds, np.zeros(5, bool), 0.015).any()

@@ -52,16 +52,24 @@ def _voxels(s: CloudState) -> None:
                                                     weights=s.weights)
 
 
+SUPPORT_NOISE_M = 0.02
+
+
 def _support(s: CloudState) -> None:
     """The support surface found by a plane fit, and everything within `trim_base` of it
     or below it, removed (with `ground_removal = "height"` the sampler trimmed at z = 0)."""
     if s.params.ground_removal != "plane":
         return
-    plane = stages.support_plane(s.points, s.params.spacing, s.params.trim_base)
+    plane = stages.support_plane(s.points, s.params.spacing, SUPPORT_NOISE_M)
     if plane is None:
         return
     normal, d = plane
-    keep = s.points @ normal + d >= s.params.trim_base
+    height = s.points @ normal + d
+    keep = height >= s.params.trim_base
+    # the object's own foot, below trim_base but above the floor's noise, stays: what
+    # joins the points above trim_base through points of that band
+    keep |= stages.grown_from(s.points, keep, (height >= SUPPORT_NOISE_M) & ~keep,
+                              1.5 * s.params.spacing)
     if not keep.any():
         raise PerceptionError(f"nothing above the support plane (z = {-d / normal[2]:.3f} m "
                               f"at the origin) by more than trim_base {s.params.trim_base} m")

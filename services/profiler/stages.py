@@ -30,6 +30,8 @@ from typing import NamedTuple
 
 import numpy as np
 import open3d as o3d
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 DENSE_VOXELS = 1 << 22  # bounding boxes of up to this many voxels are counted densely
@@ -399,6 +401,25 @@ def support_plane(points: np.ndarray, spacing: float, band: float, seed: int = 0
             return normal, d
         remaining = np.delete(remaining, inliers)
     return None
+
+
+def grown_from(points: np.ndarray, seeds: np.ndarray, candidates: np.ndarray,
+               radius: float) -> np.ndarray:
+    """The `candidates` (mask) joined to a seed (mask) through a chain of candidates, each
+    within `radius` of the next: the connected components of the radius graph over seeds
+    and candidates that hold a seed."""
+    nodes = np.flatnonzero(seeds | candidates)
+    out = np.zeros(len(points), dtype=bool)
+    if not seeds.any() or not candidates.any():
+        return out
+    pairs = cKDTree(points[nodes]).query_pairs(radius, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])),
+                       shape=(len(nodes), len(nodes)))
+    _, component = connected_components(graph, directed=False)
+    seeded = np.zeros(component.max() + 1, dtype=bool)
+    seeded[component[seeds[nodes]]] = True
+    out[nodes] = seeded[component] & candidates[nodes]
+    return out
 
 
 RANSAC_ITERATIONS = 256
