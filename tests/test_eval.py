@@ -145,3 +145,22 @@ def test_figures_count_only_what_the_robot_can_visit(tmp_path: Path):
     assert (r.coverage, r.object_coverage) == (again.fraction, again.object_fraction)
     errors = scorer.axis_errors(r.reached_poses, z).normal_error_deg
     assert np.array_equal(errors, r.normal_errors_deg)
+
+
+def test_eval_all_reports_a_scene_that_fails_and_scores_the_next(
+        sheet_scene: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]):
+    """A ball out of view, with no floor, gives no depth: its row and JSON entry name why,
+    the sheet after it is scored, and the exit status says that one failed."""
+    ball = tmp_path / "ball.yaml"
+    ball.write_text("objects:\n  - name: ball\n    primitive: sphere\n    radius: 0.05\n"
+                    "    pose: [0.45, 3.0, 0.12, 0, 0, 0]\nground: false\n"
+                    "start_pose: down_med\n")
+    out = tmp_path / "all.json"
+    code = surfpath(["eval", "all", "--scenes", str(ball), str(sheet_scene), "--json",
+                     str(out)])
+    printed = capsys.readouterr().out
+    assert code == 1 and "failed: ball" in printed
+    scenes = json.loads(out.read_text())["scenes"]
+    assert "no valid depth" in scenes["ball"]["failed"]
+    assert scenes["sheet"]["targets"] > 0
+    assert "| ball | None | failed: " in printed

@@ -156,8 +156,14 @@ def all_main(argv: list[str]) -> int:
     for k, scene in enumerate(scenes, 1):
         print(f"[eval all] scene {k}/{len(scenes)}: {scene.name} ({scene.mode or 'default mode'})",
               flush=True)
-        summary, runs = evaluate(scene, config, scene.mode, None, args.runs, args.seed,
-                                 progress=lambda line: print(line, flush=True))
+        try:
+            summary, runs = evaluate(scene, config, scene.mode, None, args.runs, args.seed,
+                                     progress=lambda line: print(line, flush=True))
+        except (EvaluationError, PerceptionError, TargetError) as exc:  # the next scene runs
+            print(f"[eval all] {scene.name} failed: {exc}", flush=True)
+            results[scene.name] = {"mode": scene.mode, "failed": str(exc)}
+            rows.append(f"| {scene.name} | {scene.mode} | failed: {exc} |")
+            continue
         results[scene.name] = summary
         rows.append(table_row(scene.name, summary))
         if args.json:
@@ -169,9 +175,11 @@ def all_main(argv: list[str]) -> int:
             summary["plot"] = png.name
     print(TABLE_HEAD)
     print("\n".join(rows))
-    print(f"evaluated {len(scenes)} scene(s) in {time.perf_counter() - t0:.1f} s")
+    failed = [name for name, result in results.items() if "failed" in result]
+    print(f"evaluated {len(scenes)} scene(s) in {time.perf_counter() - t0:.1f} s"
+          + (f"; failed: {', '.join(failed)}" if failed else ""))
     _write_json(args.json, {"scenes": results, "runs": args.runs, "seed": args.seed})
-    return 0
+    return 1 if failed else 0
 
 
 STRATEGY_HEAD = ("| scene | mode | strategy | views | stops | cycle s | sweep cycle s | "
