@@ -158,32 +158,41 @@ def stack_factory(tmp_path: Path):
 
 
 _EXIT_STATUS: list[int] = []
+LINGER_S = 10.0  # how long the threads still running at the end get to finish
 
 
 def pytest_sessionfinish(session, exitstatus) -> None:
     _EXIT_STATUS.append(int(exitstatus))
 
 
-def _report_lingering_threads() -> None:
-    """Name the threads that would keep the process from exiting (non-daemon ones, which
-    include executor workers), with where each stands: the trail to the leak."""
+def _lingering_threads() -> list[threading.Thread]:
+    """The threads that would keep the process from exiting (non-daemon ones, executor
+    workers among them) still alive after LINGER_S, each named with where it stands."""
     import traceback
 
-    frames = sys._current_frames()
+    deadline = time.monotonic() + LINGER_S
+    lingering = []
     for thread in threading.enumerate():
         if thread.daemon or thread is threading.main_thread():
             continue
+        thread.join(max(0.0, deadline - time.monotonic()))
+        if thread.is_alive():
+            lingering.append(thread)
+    frames = sys._current_frames()
+    for thread in lingering:
         stack = "".join(traceback.format_stack(frames[thread.ident])[-4:]) \
             if thread.ident in frames else ""
         print(f"lingering thread {thread.name}:\n{stack}", file=sys.stderr)
+    return lingering
 
 
 def pytest_unconfigure(config) -> None:
-    """End the process once pytest has reported: since the survey (558dd5b) a whole-suite
-    run prints its summary and then never exits (a thread some test leaves behind, not yet
-    found), which would hold CI until its time limit."""
-    if _EXIT_STATUS:
-        _report_lingering_threads()
+    """A test that leaves a thread running would hold the process after pytest has
+    reported (a Zenoh session never closed did, until stack_factory closed its bus): the
+    run fails naming the threads, and ends, instead of hanging CI."""
+    if _EXIT_STATUS and _lingering_threads():
+        print("the tests above left threads running (a bus or service not closed)",
+              file=sys.stderr)
         sys.stdout.flush()
         sys.stderr.flush()
-        os._exit(_EXIT_STATUS[0])
+        os._exit(_EXIT_STATUS[0] or 1)
