@@ -53,7 +53,9 @@ class PipelineConfig:
     spacing: float = param(0.01, lo=0.001, hi=0.2, doc="voxel size and profile slice width (m)")
     offset_y: float = param(0.13, lo=0.0, hi=2.0, doc="crop from the far y edge (robot shadow, m)")
     offset_z: float = param(0.0, lo=0.0, hi=2.0, doc="crop from the far z edge (m)")
-    trim_base: float = param(0.05, lo=0.0, hi=1.0, doc="drop points this close to the ground (m)")
+    trim_base: float = param(0.05, lo=0.0, hi=1.0,
+                             doc="drop points this close to the ground (m); with the plane "
+                                 "fit, an object's foot joined to what stands higher stays")
     ground_removal: str = param("plane", choices=("plane", "height"),
                                 doc="ground: the support plane fitted to the cloud, or the "
                                     "original's fixed height z = trim_base")

@@ -52,12 +52,16 @@ def _voxels(s: CloudState) -> None:
                                                     weights=s.weights)
 
 
+# How high the floor's own returns reach above its fitted plane: its 1 cm voxel means
+# scatter by 5 to 9 mm (one sigma) at 0.5 to 0.7 m on every shipped scene.
 SUPPORT_NOISE_M = 0.02
 
 
 def _support(s: CloudState) -> None:
     """The support surface found by a plane fit, and everything within `trim_base` of it
-    or below it, removed (with `ground_removal = "height"` the sampler trimmed at z = 0)."""
+    or below it, removed, except the object's foot: points between the floor's noise
+    (`SUPPORT_NOISE_M`) and `trim_base` joined to what stands above `trim_base` (with
+    `ground_removal = "height"` the sampler trimmed at z = 0)."""
     if s.params.ground_removal != "plane":
         return
     plane = stages.support_plane(s.points, s.params.spacing, SUPPORT_NOISE_M)
