@@ -1,7 +1,7 @@
 """The published path quality is a regression test: `surfpath eval all` on a flat, a
-curved and the default scene must not fall more than a small margin below the figures
-`docs/evaluation.md` publishes (its table between the `regression` markers, made by
-the same command)."""
+curved, the default and two floor-standing scenes must not fall more than a small margin
+below the figures `docs/evaluation.md` publishes (its table between the `regression`
+markers, made by the same command)."""
 
 from __future__ import annotations
 
@@ -15,7 +15,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "evaluation.md"
-SCENES = ("bench", "sphere", "default")  # flat, curved, the default scene
+# flat, curved, the default scene, and two standing on the floor (an object's foot)
+SCENES = ("bench", "sphere", "default", "stepped_block", "pipe_elbow")
 # how far a figure may fall below the published one before the test fails; the runs are
 # seeded, so the same code gives the same figures, and the margins only absorb
 # floating-point differences between machines
