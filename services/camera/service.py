@@ -38,6 +38,7 @@ log = logging.getLogger("camera")
 MAX_SAMPLES = 300
 RESYNC_AFTER_S = 0.25  # fall this far behind the clock and it restarts from now
 LOG_EVERY_S = 10.0
+MOVED_RAD = 1e-4  # joints that changed more than this during a render: the arm moved
 
 
 def make_backend(config: Config, backend: str, scene: str, bag_file: str) -> Any:
@@ -108,8 +109,8 @@ class _Capture:
     samples: int
     frames: queue.SimpleQueue[RgbdFrame] = field(default_factory=queue.SimpleQueue)
     delivered: int = 0
-    # time.monotonic() when asked: a frame whose render began earlier may show the arm
-    # still on its way to where the capture was asked for
+    # time.monotonic() when asked: a frame whose render began earlier, the arm moving
+    # since, shows it on its way to where the capture was asked for
     since: float = field(default_factory=time.monotonic)
 
 
@@ -180,10 +181,10 @@ class CameraService:
         log.info("capture %s: %d frames, seq %d..%d", request.request_id, request.samples,
                  first, frame.seq)
 
-    def _deliver(self, frame: RgbdFrame, began: float) -> None:
+    def _deliver(self, frame: RgbdFrame, began: float, moved: bool) -> None:
         with self._captures_lock:
             for capture in list(self._captures):
-                if capture.since > began:
+                if capture.since > began and moved:
                     continue
                 capture.frames.put(frame)
                 capture.delivered += 1
@@ -214,7 +215,7 @@ class CameraService:
                                     time.time() - stamp, self.fps)
                     start = time.time() - seq * period
                     stamp = start + seq * period
-            t0, began = time.perf_counter(), time.monotonic()
+            t0, began, q_began = time.perf_counter(), time.monotonic(), self.q
             try:
                 frame = (self.backend.render(self.q, seq=seq, joints_at=self.joints.at)
                          if paced else self.backend.render(self.q, seq=seq, stamp=stamp))
@@ -228,7 +229,7 @@ class CameraService:
             render_ms.append((time.perf_counter() - t0) * 1e3)
             self._frame_pub.put(frame)
             self.frames_published += 1
-            self._deliver(frame, began)
+            self._deliver(frame, began, bool(np.abs(self.q - q_began).max() > MOVED_RAD))
             seq += 1
             now = time.monotonic()
             if now - last_info >= 1.0:
