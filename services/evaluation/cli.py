@@ -31,11 +31,10 @@ from common.scene import SceneError, load_scene, scene_names
 from services.evaluation.pipeline import EvaluationError, evaluate
 from services.evaluation.report import plot_scene
 from services.evaluation.thesis import format_table, run_table
-from services.profiler.profiles import ProfileError
 from services.targets.generate import STRATEGIES, TargetError
 
 # What a bad scene, mode or an empty stage raises: reported in a line, exit code 2.
-USAGE_ERRORS = (SceneError, EvaluationError, ProfileError, PerceptionError, TargetError)
+USAGE_ERRORS = (SceneError, EvaluationError, PerceptionError, TargetError)  # ProfileError is one
 
 
 def _write_json(path: str | None, data: dict[str, Any]) -> None:

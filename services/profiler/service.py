@@ -31,7 +31,7 @@ from common.messages import (
 from common.pipeline import PerceptionError
 from common.service import release_freed_memory, service_main
 from services.profiler.pipeline import ClusterResult, object_surface, process_cloud, profile
-from services.profiler.profiles import ProfileError, parse_mode
+from services.profiler.profiles import parse_mode
 from services.profiler.survey import SurveyCloud, fuse_survey
 
 log = logging.getLogger("profiler")
@@ -329,7 +329,7 @@ class ProfilerService:
             return
         try:
             self._profiles_pub.put(self.profiles(request))
-        except (PerceptionError, ProfileError, ConfigError) as exc:
+        except (PerceptionError, ConfigError) as exc:  # a ProfileError is a PerceptionError
             self.bus.report_error(self.keys.profile_request, str(exc), request.request_id)
 
     def profiles(self, request: ProfileRequest) -> Profiles:
