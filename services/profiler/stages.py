@@ -412,8 +412,11 @@ def grown_from(points: np.ndarray, seeds: np.ndarray, candidates: np.ndarray,
     out = np.zeros(len(points), dtype=bool)
     if not seeds.any() or not candidates.any():
         return out
-    pairs = cKDTree(points[nodes]).query_pairs(radius, output_type="ndarray")
-    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])),
+    # only the edges that touch a candidate: how the seeds join one another does not matter
+    local = np.flatnonzero(candidates[nodes])
+    pairs = cKDTree(points[nodes]).sparse_distance_matrix(
+        cKDTree(points[nodes[local]]), radius, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs)), (pairs["i"], local[pairs["j"]])),
                        shape=(len(nodes), len(nodes)))
     _, component = connected_components(graph, directed=False)
     seeded = np.zeros(component.max() + 1, dtype=bool)
