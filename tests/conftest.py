@@ -165,6 +165,13 @@ def pytest_sessionfinish(session, exitstatus) -> None:
     _EXIT_STATUS.append(int(exitstatus))
 
 
+def _idle_executor_worker(thread: threading.Thread) -> bool:
+    """An executor's worker waiting for work: the interpreter's exit wakes and ends it."""
+    frame = sys._current_frames().get(thread.ident or -1)
+    return frame is not None and frame.f_code.co_name == "_worker" and \
+        frame.f_code.co_filename.endswith("concurrent/futures/thread.py")
+
+
 def _lingering_threads() -> list[threading.Thread]:
     """The threads that would keep the process from exiting (non-daemon ones, executor
     workers among them) still alive after LINGER_S, each named with where it stands."""
@@ -173,10 +180,10 @@ def _lingering_threads() -> list[threading.Thread]:
     deadline = time.monotonic() + LINGER_S
     lingering = []
     for thread in threading.enumerate():
-        if thread.daemon or thread is threading.main_thread():
+        if thread.daemon or thread is threading.main_thread() or _idle_executor_worker(thread):
             continue
         thread.join(max(0.0, deadline - time.monotonic()))
-        if thread.is_alive():
+        if thread.is_alive() and not _idle_executor_worker(thread):
             lingering.append(thread)
     frames = sys._current_frames()
     for thread in lingering:

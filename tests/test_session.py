@@ -75,6 +75,7 @@ def test_an_execution_is_awaited_while_the_arm_moves_past_the_plan_s_time(make_b
         took = time.monotonic() - t0
         assert result.status == "completed" and result.executed_targets == 4
         assert took > 0.5 + 1.5 * plan.cycle_time_s / 100  # past the plan-based timeout
+        session.close()  # its shots' writer, as the session service closes it
     finally:
         motion.stop()
 
