@@ -359,6 +359,9 @@ class SurveyConfig:
                             doc="distance of the survey views from the surface (m)")
     max_views: int = param(150, lo=1, hi=512,
                            doc="survey no more views than this (the first in tour order)")
+    passes: int = param(2, lo=1, hi=4,
+                        doc="survey rounds: each plans its views on the cloud the last one "
+                            "fused, and takes those not already taken")
 
 
 @dataclass

@@ -470,10 +470,12 @@ class CaptureRequest(Message):
 
     `role` "capture": the cloud the profiler clusters; "view": a survey view's cloud, kept
     by the sampler for a later fusion and not clustered; "fuse": no frames, the survey's
-    fused cloud of the captures named in `fuse` (the capture first, then its views)."""
+    fused cloud of the captures named in `fuse` (the capture first, then its views), the
+    views ranked on the normals of the clusters of capture `fuse_surface` (a survey's
+    earlier fused cloud; empty: the capture's own)."""
 
     TYPE = "CaptureRequest"
-    VERSION = 3  # 2: deadline_s; 3: role, fuse
+    VERSION = 4  # 2: deadline_s; 3: role, fuse; 4: fuse_surface
     OLDEST_VERSION = 1
     ROLES: ClassVar[tuple[str, ...]] = ("capture", "view", "fuse")
     request_id: str
@@ -484,6 +486,7 @@ class CaptureRequest(Message):
     deadline_s: float = 0.0  # the sender waits this long from sending; 0: the session's
     role: str = "capture"
     fuse: list[str] = field(default_factory=list)  # role "fuse": request ids, capture first
+    fuse_surface: str = ""  # role "fuse": whose clusters' normals rank the views
 
     def validate(self) -> None:
         if self.samples < 1:
@@ -493,6 +496,8 @@ class CaptureRequest(Message):
             raise self.error("role", f"{self.role!r} is not one of {', '.join(self.ROLES)}")
         if (self.role == "fuse") != bool(self.fuse):
             raise self.error("fuse", "names the captures to fuse exactly when role is fuse")
+        if self.fuse_surface and self.role != "fuse":
+            raise self.error("fuse_surface", "names a capture only when role is fuse")
 
 
 @dataclass(kw_only=True)

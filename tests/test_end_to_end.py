@@ -74,10 +74,11 @@ def test_demo_command_runs_a_full_inspection(tmp_path: Path):
     run, report = _regress(next(out.glob("*.mcap")), tmp_path / "same.json")
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
     assert {s["outcome"] for s in report["steps"]} == {"same"}
-    # the first capture and its survey's views plan, the views' clouds, their fusion, and
-    # the fused capture's clusters, profiles, targets and plan
+    # the first capture and its survey's two rounds (each: its views' plan, the views'
+    # clouds, their fusion, unless the second finds no view not taken already), and the
+    # fused capture's clusters, profiles, targets and plan
     names = [s["step"] for s in report["steps"]]
-    assert names.count("ik multi-x") == 2 and "survey fusion" in names
+    assert names.count("ik multi-x") == 3 and names.count("survey fusion") in (1, 2)
     assert names.count("survey view") == int(re.search(r"survey views captured +(\d+)",
                                                        text).group(1)) > 0
     assert max(r["diff"] for r in report["rows"] if r["diff"] is not None) == 0.0

@@ -15,7 +15,14 @@ from common.scene import load_scene
 from services.evaluation.pipeline import Evaluator
 from services.profiler.pipeline import process_cloud
 from services.profiler.stages import line_of_sight
-from services.profiler.survey import SurveyCloud, clusters_on, fuse_survey
+from services.profiler.survey import (
+    REVISIT_DEG,
+    REVISIT_M,
+    SurveyCloud,
+    clusters_on,
+    fuse_survey,
+    new_views,
+)
 from services.sampler.pipeline import sample
 from tests.test_perception import Collector, _bus_overrides, start_services
 
@@ -58,6 +65,30 @@ def test_each_cube_comes_from_its_least_noisy_source():
     assert np.median(view.weights) > 2 * np.median(capture.weights)
 
 
+def test_a_surface_on_a_cube_face_keeps_both_halves_of_its_noise():
+    """A sheet lying on a face of the fusion's cubes (z = 0.12, cubes of two voxels) has
+    its noise's two halves in the cubes above and below, with voxel means about 0.8 sigma
+    off it; the capture's fitted surface lies just below the face. The view's voxels on
+    both sides stay, so the fused sheet is not shifted by half its noise."""
+    rng = np.random.default_rng(3)
+    sigma = 0.0015
+
+    def sheet(n: int, noise_m: float) -> np.ndarray:
+        return np.c_[rng.uniform(-0.1, 0.1, (n, 2)), 0.12 + rng.normal(0.0, noise_m, n)]
+
+    down = np.array([0.0, 0.0, -1.0])
+    capture = SurveyCloud.of(sheet(20000, 0.004), np.array([0.0, 0.0, 0.7]), down, SPACING)
+    surface = capture.points.astype(float)
+    surface[:, 2] = 0.1195
+    view = SurveyCloud.of(sheet(80000, sigma), np.array([0.0, 0.0, 0.42]), down, SPACING)
+    up = np.tile([0.0, 0.0, 1.0], (len(surface), 1))
+    points, _, origin = fuse_survey(capture, [view], surface, up, SPACING, NoiseConfig())
+    seen = points[origin == 0, 2]
+    assert len(seen) > 0.9 * len(view.points)
+    assert (seen >= 0.12).mean() > 0.4
+    assert abs(seen.mean() - 0.12) < 0.2 * sigma
+
+
 def test_without_views_the_capture_is_the_fused_cloud():
     rng = np.random.default_rng(1)
     capture = SurveyCloud.of(_plane(rng, 20000, 0.2, 0.002), np.array([0.0, 0.0, 0.6]),
@@ -76,6 +107,19 @@ def test_the_object_is_found_again_among_the_fused_clusters():
     assert clusters_on(first[:0], points, labels, 0.05) == []
 
 
+def test_a_later_survey_round_takes_only_views_not_taken_already():
+    """A view near a taken one and looking the same way is not new; one as near but
+    turned past REVISIT_DEG, or as aligned but further than REVISIT_M, is."""
+    down = [0.0, 0.0, -1.0]
+    visited = np.array([[0.4, 0.0, 0.5, *down]])
+    turn = np.radians(REVISIT_DEG + 5)
+    views = np.array([[0.4 + 0.5 * REVISIT_M, 0.0, 0.5, *down],
+                      [0.4, 0.0, 0.5, np.sin(turn), 0.0, -np.cos(turn)],
+                      [0.4 + 1.5 * REVISIT_M, 0.0, 0.5, *down]])
+    assert new_views(views, visited).tolist() == [1, 2]
+    assert new_views(views, np.zeros((0, 6))).tolist() == [0, 1, 2]
+
+
 def test_a_fuse_request_names_its_captures():
     with pytest.raises(MessageError, match="fuse"):
         CaptureRequest(request_id="f", samples=1, role="fuse")
@@ -83,6 +127,8 @@ def test_a_fuse_request_names_its_captures():
         CaptureRequest(request_id="f", samples=1, fuse=["a", "b"])
     with pytest.raises(MessageError, match="role"):
         CaptureRequest(request_id="f", samples=1, role="survey")
+    with pytest.raises(MessageError, match="fuse_surface"):
+        CaptureRequest(request_id="f", samples=1, fuse_surface="a-fused")
     with pytest.raises(MessageError, match="weights"):
         PointCloud(request_id="p", points=np.zeros((2, 3), np.float32),
                    weights=np.array([1.0, 0.0], np.float32), viewpoint=np.zeros(3))
@@ -98,13 +144,14 @@ def test_a_survey_through_the_sampler_and_the_profiler(make_bus, router):
     """The session's survey on a real bus: a capture, views captured and kept as voxel
     means (not clustered), their fusion clustered under its own id, with normals closer
     to the sphere's than the capture's; a fusion naming a view the profiler does not
-    hold is refused, naming it."""
+    hold is refused, naming it; a second round's fusion ranks the views on the first
+    fused cloud's normals, which it must hold."""
     config = load_config(overrides=_bus_overrides(router), env={})
     evaluator = Evaluator(load_scene("sphere"), config, "multi-x", 1)
     start = [evaluator.camera.render(evaluator.q_start, seq=0, stamp=1000.0)]
     merged = sample(start, config.pipeline)
     first = process_cloud(merged.points, merged.viewpoint, merged.view_axis, config.pipeline)
-    joints = evaluator.survey_joints(merged, first)
+    joints, _ = evaluator.survey_views(merged, first, list(first.selected))
     assert len(joints) >= 4
     frames = {"c1": start} | {f"c1-view-{i}": [evaluator.camera.render(q, seq=1,
                                                                       stamp=1001.0 + i)]
@@ -154,14 +201,21 @@ def test_a_survey_through_the_sampler_and_the_profiler(make_bus, router):
     error_before = _sphere_error_deg(clusters.points[before], clusters.normals[before])
     error_after = _sphere_error_deg(fused.points[after], fused.normals[after])
     assert np.median(error_after) < 0.6 * np.median(error_before)
+    capture.put(CaptureRequest(request_id="c1-fused2", samples=1, role="fuse",
+                               fuse=["c1", *views], fuse_surface="c1-fused"))
+    assert seen.wait("clusters", 3)[2].request_id == "c1-fused2"
     capture.put(CaptureRequest(request_id="c1-lost", samples=1, role="fuse",
                                fuse=["c1", "c1-view-99"]))
     error = seen.wait("error")[0]
     assert error.request_id == "c1-lost" and "c1-view-99" in error.reason
+    capture.put(CaptureRequest(request_id="c1-unranked", samples=1, role="fuse",
+                               fuse=["c1", *views], fuse_surface="c1-nowhere"))
+    unranked = seen.wait("error", 2)[1]
+    assert unranked.request_id == "c1-unranked" and "c1-nowhere" in unranked.reason
     # a fusion of more views than the profiler keeps is refused by size, naming it
     capture.put(CaptureRequest(request_id="c1-huge", samples=1, role="fuse",
                                fuse=["c1", *[f"v{i}" for i in range(600)]]))
-    huge = seen.wait("error", 2)[1]
+    huge = seen.wait("error", 3)[2]
     assert huge.request_id == "c1-huge" and huge.refused == "too_large", huge
     assert "601 captures to fuse" in huge.reason
 

@@ -42,7 +42,7 @@ from services.motion.sweep import BlurLimit, blur_capped_sweep, swept_cycle_s
 from services.motion.trajectory import Limits
 from services.profiler.pipeline import ClusterResult, object_surface, process_cloud, profile
 from services.profiler.profiles import parse_mode
-from services.profiler.survey import SurveyCloud, clusters_on, fuse_survey
+from services.profiler.survey import SurveyCloud, clusters_on, fuse_survey, new_views
 from services.sampler.pipeline import Sample, frame_cloud, merge_samples
 from services.targets.generate import TargetParams
 from services.targets.views import make_targets
@@ -161,62 +161,79 @@ class Evaluator:
             lit += int(self.camera.stats.noise.strobe_lit)
         return frames, lit
 
-    def survey_joints(self, merged: Sample, clusters: ClusterResult) -> np.ndarray:
-        """The joints of the survey's reachable views of the chosen object (the views
-        strategy at `survey.standoff`), in tour order, at most `survey.max_views`."""
+    def survey_views(self, merged: Sample, clusters: ClusterResult, chosen: list[int]
+                     ) -> tuple[np.ndarray, np.ndarray]:
+        """The joints and camera positions and axes ((V, 7), (V, 6)) of the survey's
+        reachable views of the `chosen` clusters (the views strategy at `survey.standoff`),
+        in tour order."""
         params, cfg = self.config.pipeline, self.config.survey
-        profiles, _ = profile(clusters, self.mode, [], params)
+        none = np.zeros((0, 7)), np.zeros((0, 6))
+        profiles, _ = profile(clusters, self.mode, chosen, params)
         if not profiles:
-            return np.zeros((0, 7))
+            return none
         views = make_targets(
             np.concatenate([p.points for p in profiles]),
             np.concatenate([p.normals for p in profiles]),
             np.concatenate([np.full(len(p.points), i, np.int32) for i, p in enumerate(profiles)]),
             dataclasses.replace(self.target_params, strategy="views", z_offset=cfg.standoff),
             self.score_camera, self.config.inspection, merged.viewpoint,
-            self.config.motion.free_roll, object_surface(clusters, [], params))
+            self.config.motion.free_roll, object_surface(clusters, chosen, params))
         if not len(views):
-            return np.zeros((0, 7))
+            return none
         planned = plan_path(self.solver, "eval-survey", views.camera_poses, self.q_start,
                             self.limits, "camera", self.config.motion.free_roll,
                             self.config.motion.unreachable_policy, 0.0, views.profile_ids)
-        return planned.ik.q[np.flatnonzero(planned.ik.reachable)[:cfg.max_views]]
+        reach = np.flatnonzero(planned.ik.reachable)
+        T = as_transforms(views.camera_poses[reach])
+        return planned.ik.q[reach], np.hstack([T[:, :3, 3], T[:, :3, 2]])
 
     def survey(self, merged: Sample, clusters: ClusterResult, stamp: float
                ) -> tuple[ClusterResult, list[int], int]:
-        """The session's survey step (`[survey]`): s frames at each of `survey_joints`,
-        fused with the first capture and clustered again. Returns the fused clusters, the
-        object's clusters among them and the views captured (the arm then moves back to
-        the start pose: the path is planned from there)."""
-        params = self.config.pipeline
+        """The session's survey step (`[survey]`): `survey.passes` rounds, each planning its
+        views on the last round's fused cloud (the first on the capture) and visiting
+        those not already seen (`new_views`), s frames at each; every view so far fused
+        with the first capture, ranked on the last cloud's normals, and clustered again.
+        Returns the fused clusters, the object's clusters among them and the views
+        captured (the arm then moves back to the start pose: the path is planned from
+        there)."""
+        params, cfg = self.config.pipeline, self.config.survey
         fps, timings = self.config.camera.fps, Timings()
-        seen = []
-        for n, q in enumerate(self.survey_joints(merged, clusters)):
-            frames = [self.camera.render(q, seq=k, stamp=stamp + n + k / fps)
-                      for k in range(self.samples)]
-            try:
-                view = merge_samples(frames, [frame_cloud(f, params, timings) for f in frames],
-                                     params, timings)
-            except PerceptionError:  # nothing there for this view: the capture's points stay
-                continue
-            seen.append(SurveyCloud.of(view.points, view.viewpoint, view.view_axis,
-                                       params.spacing))
-        if not seen:
-            return clusters, list(clusters.selected), 0
         capture = SurveyCloud.of(merged.points, merged.viewpoint, merged.view_axis,
                                  params.spacing)
-        points, weights, _ = fuse_survey(capture, seen, clusters.points, clusters.normals,
-                                         params.spacing, self.config.camera.noise)
-        fused = process_cloud(points, merged.viewpoint, merged.view_axis, params,
-                              weights=weights, visible=True)
         first_object = clusters.points[np.isin(clusters.labels, clusters.selected)]
-        found = clusters_on(first_object, fused.points, fused.labels, params.eps)
-        if not found:  # as the session does: the first capture is profiled
-            log.warning("the fused cloud has no cluster on the object chosen in the first "
-                        "capture (%d clusters); profiling the first capture",
-                        len(fused.summary.ids))
-            return clusters, list(clusters.selected), 0
-        return fused, found, len(seen)
+        seen: list[SurveyCloud] = []
+        visited = np.zeros((0, 6))
+        current, chosen, used = clusters, list(clusters.selected), 0
+        for _ in range(cfg.passes):
+            joints, views = self.survey_views(merged, current, chosen)
+            fresh = new_views(views, visited)[:max(cfg.max_views - len(visited), 0)]
+            if not len(fresh):
+                break
+            visited = np.vstack([visited, views[fresh]])
+            for q in joints[fresh]:
+                frames = [self.camera.render(q, seq=k, stamp=stamp + len(seen) + k / fps)
+                          for k in range(self.samples)]
+                try:
+                    view = merge_samples(frames, [frame_cloud(f, params, timings)
+                                                  for f in frames], params, timings)
+                except PerceptionError:  # nothing there for this view: the capture's stay
+                    continue
+                seen.append(SurveyCloud.of(view.points, view.viewpoint, view.view_axis,
+                                           params.spacing))
+            if not seen:
+                break
+            points, weights, _ = fuse_survey(capture, seen, current.points, current.normals,
+                                             params.spacing, self.config.camera.noise)
+            fused = process_cloud(points, merged.viewpoint, merged.view_axis, params,
+                                  weights=weights, visible=True)
+            found = clusters_on(first_object, fused.points, fused.labels, params.eps)
+            if not found:  # as the session does: the last cloud that had the object stands
+                log.warning("the fused cloud has no cluster on the object chosen in the "
+                            "first capture (%d clusters); keeping the cloud before it",
+                            len(fused.summary.ids))
+                break
+            current, chosen, used = fused, found, len(seen)
+        return current, chosen, used
 
     def _sweep(self, waypoints: np.ndarray, ids: np.ndarray):
         """The sweep the motion service would time through a profile's waypoints."""

@@ -227,6 +227,8 @@ class ProfilerService:
         first, view_ids = request.fuse[0], request.fuse[1:]
         with self._cond:
             entry = self._entries.get(first)
+            ranked_on = self._entries.get(request.fuse_surface) if request.fuse_surface \
+                else entry
             views = [self._views.get(v) for v in view_ids]
             missing = [v for v, view in zip(view_ids, views, strict=True) if view is None]
             if park and entry is not None and missing and all(
@@ -243,8 +245,10 @@ class ProfilerService:
         if busy >= 0:
             self.admission.refuse(rid, "busy", f"{busy} fusions already wait for their views")
             return
-        if entry is None or missing:
+        if entry is None or ranked_on is None or missing:
             lost = ([f"the clusters of capture {first!r}"] if entry is None else []) + \
+                ([f"the clusters of capture {request.fuse_surface!r}"]
+                 if entry is not None and ranked_on is None else []) + \
                 [f"view {v!r}" for v in missing[:5]] + \
                 ([f"{len(missing) - 5} more views"] if len(missing) > 5 else [])
             self._fail(rid, self.keys.capture, f"cannot fuse {rid!r}: the profiler does not "
@@ -256,8 +260,8 @@ class ProfilerService:
                                  if base.view_axis is not None else entry.result.view_axis,
                                  params.spacing, base.weights)
         points, weights, origin = fuse_survey(
-            capture, [v for v in views if v is not None], entry.result.points,
-            entry.result.normals, params.spacing, self.config.camera.noise)
+            capture, [v for v in views if v is not None], ranked_on.result.points,
+            ranked_on.result.normals, params.spacing, self.config.camera.noise)
         fused = PointCloud(request_id=rid, label="fused", points=points.astype(np.float32),
                            weights=weights.astype(np.float32), viewpoint=base.viewpoint,
                            view_axis=base.view_axis, sample_counts=base.sample_counts,

@@ -21,6 +21,13 @@ obliquely, at a p95 normal error of 27 deg against 10). The capture's points awa
 its surface stay, and its points within a cube of a view's chosen surface go (its noise
 scattered that surface over the neighbouring cubes).
 
+The views are planned on the capture's own normals, which its grazing noise tilts toward
+the camera (on a pipe's flanks by 10 to 19 deg), so the first round looks at the flanks
+askew and sees them at incidences where the noise is still large. A second round
+(`survey.passes`) plans its views on the first round's fused cloud, takes those that no
+view already taken stands near (`new_views`), and fuses every view so far, ranked on the
+fused cloud's normals.
+
 Clouds are kept as voxel means with their counts (`SurveyCloud`): a view holds a few
 thousand voxels where its frame held 300 000 points, so a survey of a hundred views
 stays within a few megabytes. A view close in holds several times the capture's returns
@@ -40,6 +47,10 @@ from services.camera.noise import depth_sigma_ahn
 from services.profiler.stages import line_of_sight, voxel_downsample
 
 CUBE_VOXELS = 2  # a source is chosen per cube of this many voxels a side
+OFF_SURFACE_VOXELS = 0.5  # a voxel this near a surface point, along its normal and across
+# it, lies on that surface though in a cube the surface does not pass through
+REVISIT_M = 0.05  # a later pass's view this near an earlier one, looking the same way,
+REVISIT_DEG = 10.0  # is not taken again
 _BITS = 21  # per axis of a packed cube key: +-2^20 cubes, kilometres at centimetre cubes
 
 
@@ -83,30 +94,43 @@ def fuse_survey(capture: SurveyCloud, views: list[SurveyCloud], surface: np.ndar
                 normals: np.ndarray, spacing: float, noise: NoiseConfig
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The fused cloud (points, weights) and, per point, where it came from (-1: the
-    capture, k: view k). `surface`, `normals`: the capture's cleaned voxels and their
-    normals. Per cube of `CUBE_VOXELS * spacing` holding some of the surface, the points
-    of the source (the capture or a view) with the least expected noise there
-    (`SurveyCloud.expected_noise` at the nearest surface normal); elsewhere the capture's."""
+    capture, k: view k). `surface`, `normals`: the cleaned voxels the sources are ranked
+    on, with their normals (the capture's own, or an earlier survey round's fused cloud).
+    Per cube of `CUBE_VOXELS * spacing` holding some of the surface, the points of the
+    source (the capture or a view) with the least expected noise there
+    (`SurveyCloud.expected_noise` at the nearest surface normal); elsewhere the capture's.
+    A source's voxel counts in the cube of the surface point nearest it, so the voxels on
+    either side of a cube's face that one surface holds are chosen together."""
     cube = CUBE_VOXELS * spacing
-    near = np.unique(_keys(np.floor(surface / cube).astype(np.int64)))
+    surface_keys = _keys(np.floor(surface / cube).astype(np.int64))
+    near = np.unique(surface_keys)
     tree = cKDTree(surface)
     sources = [capture, *views]
     rows, keys, sigmas, seen = [], [], [], []
     for cloud in sources:  # per source, vectorised over its voxels
-        key = _keys(np.floor(cloud.points / cube).astype(np.int64))
         # what each source saw of the surface it saw, not what lies behind it
-        visible = np.zeros(len(key), dtype=bool)
-        visible[line_of_sight(cloud.points, cloud.viewpoint, cloud.view_axis, spacing)] = True
-        inside = np.flatnonzero(np.isin(key, near) & visible)
-        seen.append(visible & ~np.isin(key, near))
-        distance, nearest = tree.query(cloud.points[inside], distance_upper_bound=2.0 * cube)
+        visible = line_of_sight(cloud.points, cloud.viewpoint, cloud.view_axis, spacing)
+        points = cloud.points[visible]
+        distance, nearest = tree.query(points, distance_upper_bound=2.0 * cube)
         found = np.isfinite(distance)
-        normal = np.full((len(inside), 3), np.nan)
-        normal[found] = normals[nearest[found]]
-        rows.append(inside)
-        keys.append(key[inside])
-        sigmas.append(SurveyCloud(cloud.points[inside], cloud.weights[inside], cloud.viewpoint,
-                                  cloud.view_axis).expected_noise(normal, noise))
+        nearest = np.where(found, nearest, 0)
+        offset = points - surface[nearest]
+        along = np.einsum("ij,ij->i", offset, normals[nearest])
+        across = np.linalg.norm(offset - along[:, None] * normals[nearest], axis=1)
+        # a voxel in a cube the surface passes through, or just off a surface point: a
+        # surface on a cube's face has its noise's two halves on either side (voxel means
+        # about 0.8 sigma off it), and leaving one half out would shift the surface so much
+        own_keys = _keys(np.floor(points / cube).astype(np.int64))
+        off = OFF_SURFACE_VOXELS * spacing
+        member = np.isin(own_keys, near) | (found & (np.abs(along) <= off) & (across <= off))
+        away = np.zeros(len(cloud.points), dtype=bool)
+        away[visible[~member]] = True
+        seen.append(away)
+        rows.append(visible[member])
+        keys.append(np.where(found, surface_keys[nearest], own_keys)[member])
+        normal = np.where(found[:, None], normals[nearest], np.nan)[member]
+        sigmas.append(SurveyCloud(points[member], cloud.weights[visible[member]],
+                                  cloud.viewpoint, cloud.view_axis).expected_noise(normal, noise))
     source = np.concatenate([np.full(len(r), k - 1) for k, r in enumerate(rows)])
     key, sigma = np.concatenate(keys), np.concatenate(sigmas)
     # mean expected noise per (cube, source), then per cube the quietest source
@@ -137,6 +161,18 @@ def fuse_survey(capture: SurveyCloud, views: list[SurveyCloud], surface: np.ndar
         points[0], weights[0] = points[0][apart], weights[0][apart]
     origin = [np.full(len(p), k - 1) for k, p in enumerate(points)]
     return np.concatenate(points), np.concatenate(weights), np.concatenate(origin)
+
+
+def new_views(views: np.ndarray, visited: np.ndarray) -> np.ndarray:
+    """Indices of the `views` ((V, 6): camera position, unit optical axis) that no
+    `visited` view ((M, 6)) already stands near: within `REVISIT_M` of it and looking
+    within `REVISIT_DEG` of its axis. A later survey pass re-plans on a sharper cloud;
+    where its view is one already taken, capturing again adds nothing."""
+    if len(visited) == 0 or len(views) == 0:
+        return np.arange(len(views))
+    close = np.linalg.norm(views[:, None, :3] - visited[None, :, :3], axis=2) <= REVISIT_M
+    aligned = views[:, 3:] @ visited[:, 3:].T >= np.cos(np.radians(REVISIT_DEG))
+    return np.flatnonzero(~(close & aligned).any(axis=1))
 
 
 def clusters_on(object_points: np.ndarray, points: np.ndarray, labels: np.ndarray,

@@ -28,6 +28,7 @@ import numpy as np
 from common import messages as m
 from common.bus import Bus, BusError, NoReply, Refused
 from common.config import Config
+from common.geometry import pose7_to_matrix
 from services.session.requests import BUSY_RETRY_S, Inbox, RequestClient, StepFailed
 from services.session.shots import ShotError
 
@@ -173,14 +174,16 @@ class InspectionSession:
 
     def survey(self, rid: str, mode: str, chosen: list[int], samples: int,
                iteration: int) -> tuple[str, list[int]]:
-        """The survey (`[survey]`, services/profiler/survey.py): the views strategy's views
-        of the chosen clusters at `survey.standoff`, a capture at each reachable one, and
-        their fusion with capture `rid`; returns the fused capture's id and the clusters
-        of it that are the chosen object. Nothing to survey (no views planned, none
-        reachable, every view's capture failed) leaves the first capture, with a
-        warning."""
+        """The survey (`[survey]`, services/profiler/survey.py): `survey.passes` rounds,
+        each planning the views strategy's views at `survey.standoff` on the last round's
+        fused cloud (the first on capture `rid`), capturing at each reachable one not
+        already taken (`new_views`), and fusing every view so far with capture `rid`;
+        returns the last fused capture's id and the clusters of it that are the chosen
+        object. Nothing to survey (no views planned, none reachable, every view's capture
+        failed) leaves the first capture, with a warning; a later round that finds nothing
+        to add, or fails, leaves the round before it."""
         from services.camera.service import joint_positions
-        from services.profiler.survey import clusters_on
+        from services.profiler.survey import clusters_on, new_views
 
         cfg = self.config
         t0 = time.perf_counter()
@@ -189,32 +192,101 @@ class InspectionSession:
             raise StepFailed("survey", "motion", "no joint state: where the capture was taken "
                              "is unknown")
         capture_q = joint_positions(state)
-        self.report("survey", f"planning survey views at {cfg.survey.standoff:.2f} m", 0.36)
+        first_object = self._object_parts[-1][0]
+        base, found, captured, moved = rid, chosen, [], False
+        visited = np.zeros((0, 6))
+        for round_ in range(1, cfg.survey.passes + 1):
+            self.report("survey", f"round {round_}: planning survey views at "
+                        f"{cfg.survey.standoff:.2f} m", 0.36)
+            try:
+                views, plan = self._survey_views(base, mode, found, iteration)
+            except StepFailed as exc:  # nothing to survey: the last cloud is profiled
+                why = f"no survey views ({exc.service}: {exc.reason})"
+                if round_ == 1:
+                    return self._survey_skipped(why, t0, rid, chosen)
+                log.warning("[survey] round %d: %s; keeping round %d", round_, why, round_ - 1)
+                break
+            reach = np.flatnonzero(plan.reachable)
+            T = pose7_to_matrix(views.camera_poses[reach])
+            seen_from = np.hstack([T[:, :3, 3], T[:, :3, 2]])
+            fresh = new_views(seen_from, visited)[:max(cfg.survey.max_views - len(visited), 0)]
+            for key, count in (("survey_views", len(plan.q)),  # over auto mode's iterations
+                               ("survey_views_reachable", int(plan.reachable.sum()))):
+                self.summary[key] = self.summary.get(key, 0) + count
+            self.report("survey", f"round {round_}: {len(fresh)} of {len(plan.q)} survey "
+                        f"views to visit ({len(reach) - len(fresh)} reachable ones taken "
+                        "already or past survey.max_views)", 0.37)
+            if not len(fresh):
+                break
+            visited = np.vstack([visited, seen_from[fresh]])
+            moved = True
+            captured += self._survey_captures(base, plan, reach[fresh], samples, iteration)
+            if not captured:
+                break
+            fused = f"{rid}-fused" if round_ == 1 else f"{rid}-fused{round_}"
+            try:
+                clusters = self._fuse(fused, [rid, *captured], base, iteration)
+            except StepFailed as exc:  # the fusion failed: the last cloud still stands
+                why = f"the fusion failed ({exc.service}: {exc.reason})"
+                if round_ == 1:
+                    self.move_to(q=capture_q.tolist(), step="survey")
+                    return self._survey_skipped(why, t0, rid, chosen)
+                log.warning("[survey] round %d: %s; keeping round %d", round_, why, round_ - 1)
+                break
+            on = clusters_on(first_object, clusters.points, clusters.labels, cfg.pipeline.eps)
+            if not on:  # the object cannot be told in the fused cloud: keep the last
+                why = (f"the fused cloud has no cluster on the object chosen in the first "
+                       f"capture ({len(clusters.ids)} clusters)")
+                if round_ == 1:
+                    self.move_to(q=capture_q.tolist(), step="survey")
+                    return self._survey_skipped(why, t0, rid, chosen)
+                log.warning("[survey] round %d: %s; keeping round %d", round_, why, round_ - 1)
+                break
+            on_object = np.isin(clusters.labels, on)
+            self._object_parts[-1] = (clusters.points[on_object], clusters.normals[on_object])
+            base, found = fused, on
+            self.report("survey", f"round {round_}: {len(captured)} views fused: "
+                        f"{len(clusters.points)} voxels; object: clusters {on}", 0.38,
+                        survey_views=len(captured), selected=on)
+        self.summary["survey_views_captured"] = (self.summary.get("survey_views_captured", 0)
+                                                 + len(captured))
+        if moved:  # the path is planned from where the capture was taken, as without
+            self.move_to(q=capture_q.tolist(), step="survey")
+        if base == rid:
+            return self._survey_skipped("no view captured", t0, rid, chosen)
+        ms = self._timed("survey", t0)
+        self.report("survey", f"{len(captured)} views fused in {ms / 1e3:.1f} s; object: "
+                    f"clusters {found}", 0.38, survey_views=len(captured), selected=found)
+        return base, found
+
+    def _survey_views(self, base: str, mode: str, chosen: list[int], iteration: int
+                      ) -> tuple[m.InspectionTargets, m.MotionPlan]:
+        """The views strategy's views at `survey.standoff` of clusters `chosen` of capture
+        `base`, and their IK plan."""
+        cfg = self.config
         began = time.monotonic()
         request = m.ProfileRequest(
-            request_id=rid, mode=mode, cluster_ids=chosen, iteration=iteration,
+            request_id=base, mode=mode, cluster_ids=chosen, iteration=iteration,
             parameters={"strategy": "views", "z_offset": cfg.survey.standoff},
             deadline_s=cfg.session.step_timeout_s)
-        try:
-            self.requests.call("survey", "profiler", m.Profiles, rid,
-                               lambda: self._profile.put(request), resend=False)
-            views = self.requests.call("survey", "targets", m.InspectionTargets, rid,
-                                       lambda: None, resend=False, since=began,
-                                       again=lambda: self._profile.put(request))
-            plan = self.check_ik(views, record=False)
-        except StepFailed as exc:  # nothing to survey: the first capture is profiled
-            return self._survey_skipped(f"no survey views ({exc.service}: {exc.reason})",
-                                        t0, rid, chosen)
-        reach = np.flatnonzero(plan.reachable)[:cfg.survey.max_views]
-        for key, count in (("survey_views", len(plan.q)),  # over auto mode's iterations
-                           ("survey_views_reachable", int(plan.reachable.sum()))):
-            self.summary[key] = self.summary.get(key, 0) + count
-        self.report("survey", f"{len(reach)} of {len(plan.q)} survey views to visit", 0.37)
+        self.requests.call("survey", "profiler", m.Profiles, base,
+                           lambda: self._profile.put(request), resend=False)
+        views = self.requests.call("survey", "targets", m.InspectionTargets, base,
+                                   lambda: None, resend=False, since=began,
+                                   again=lambda: self._profile.put(request))
+        return views, self.check_ik(views, record=False)
+
+    def _survey_captures(self, base: str, plan: m.MotionPlan, targets: np.ndarray,
+                         samples: int, iteration: int) -> list[str]:
+        """Move to each of the plan's `targets` in turn and capture a survey view there;
+        the ids of the views captured (a view whose capture failed is left out, and the
+        capture's own points stay there)."""
+        cfg = self.config
         timeout = cfg.session.step_timeout_s + 1.5 * plan.cycle_time_s / (
             cfg.motion.sim_speed if cfg.motion.backend == "sim" else 1.0)
         captured: list[str] = []
-        for n, i in enumerate(reach):
-            moved = self._move_to_target(f"{rid}-survey", plan, int(i), timeout, "survey")
+        for n, i in enumerate(targets):
+            moved = self._move_to_target(f"{base}-survey", plan, int(i), timeout, "survey")
             if moved.status != "completed":
                 raise StepFailed("survey", "motion", f"moving to survey view {i} "
                                  f"{moved.status}: {moved.reason}")
@@ -222,7 +294,7 @@ class InspectionSession:
                                         cfg.shots.settle_timeout_s)
             if why:
                 log.warning("[survey] view %d: %s; capturing anyway", i, why)
-            view_id = f"{rid}-view-{i}"
+            view_id = f"{base}-view-{i}"
             capture = m.CaptureRequest(request_id=view_id, samples=samples,
                                        camera_id=cfg.camera.camera_id,
                                        session_id=self.request_id, iteration=iteration,
@@ -230,45 +302,28 @@ class InspectionSession:
             try:
                 self.requests.call("survey", "sampler", m.PointCloud, view_id,
                                    lambda c=capture: self._capture.put(c))
-            except StepFailed as exc:  # one view less: the capture's own points stay there
+            except StepFailed as exc:
                 log.warning("[survey] view %d not captured: %s", i, exc.reason)
                 continue
             captured.append(view_id)
             if n % 10 == 9:
-                self.report("survey", f"{len(captured)} of {len(reach)} views captured", 0.37)
-        self.summary["survey_views_captured"] = (self.summary.get("survey_views_captured", 0)
-                                                 + len(captured))
-        if len(reach):  # the path is planned from where the capture was taken, as without
-            self.move_to(q=capture_q.tolist(), step="survey")
-        if not captured:
-            return self._survey_skipped("no view captured", t0, rid, chosen)
-        fused = f"{rid}-fused"
+                self.report("survey", f"{n + 1} of {len(targets)} views visited", 0.37)
+        return captured
+
+    def _fuse(self, fused: str, captures: list[str], surface: str, iteration: int
+              ) -> m.Clusters:
+        """The clusters of `fused`: the capture `captures[0]` fused with its views
+        `captures[1:]`, ranked on the normals of capture `surface`'s clusters."""
+        cfg = self.config
         capture_began = time.monotonic()
         self._last_capture = m.CaptureRequest(
             request_id=fused, samples=1, camera_id=cfg.camera.camera_id,
             session_id=self.request_id, iteration=iteration, role="fuse",
-            fuse=[rid, *captured], deadline_s=cfg.session.step_timeout_s)
-        try:
-            clusters = self.requests.call("survey", "profiler", m.Clusters, fused,
-                                          lambda: self._capture.put(self._last_capture),
-                                          since=capture_began)
-        except StepFailed as exc:  # the fusion failed: the first capture still stands
-            return self._survey_skipped(f"the fusion failed ({exc.service}: {exc.reason})",
-                                        t0, rid, chosen)
-        first_object = self._object_parts[-1][0]
-        found = clusters_on(first_object, clusters.points, clusters.labels,
-                            cfg.pipeline.eps)
-        if not found:  # the object cannot be told in the fused cloud: keep the first
-            return self._survey_skipped(f"the fused cloud has no cluster on the object chosen "
-                                        f"in the first capture ({len(clusters.ids)} clusters)",
-                                        t0, rid, chosen)
-        on_object = np.isin(clusters.labels, found)
-        self._object_parts[-1] = (clusters.points[on_object], clusters.normals[on_object])
-        ms = self._timed("survey", t0)
-        self.report("survey", f"{len(captured)} views fused: {len(clusters.points)} voxels in "
-                    f"{ms / 1e3:.1f} s; object: clusters {found}", 0.38,
-                    survey_views=len(captured), selected=found)
-        return fused, found
+            fuse=captures, fuse_surface="" if surface == captures[0] else surface,
+            deadline_s=cfg.session.step_timeout_s)
+        return self.requests.call("survey", "profiler", m.Clusters, fused,
+                                  lambda: self._capture.put(self._last_capture),
+                                  since=capture_began)
 
     def _survey_skipped(self, why: str, t0: float, rid: str, chosen: list[int]
                         ) -> tuple[str, list[int]]:
