@@ -233,3 +233,22 @@ def test_a_survey_with_no_reachable_view_profiles_the_first_capture(stack_factor
     assert summary["survey_views"] > 0 and summary["survey_views_reachable"] == 0
     assert summary["survey_skipped"] == "no view captured"
     assert summary["targets"] > 0 and summary["reachable"] > 0
+
+
+def test_survey_max_views_bounds_the_views_of_every_round(stack_factory):
+    """`survey.max_views` counts the views of both rounds: with 3, the first round takes 3
+    and the second, planned again on the fused cloud, none; the plan is cut from the
+    first round's fused cloud."""
+    from services.session.client import run_session
+
+    _, bus = stack_factory("sphere", {"SURFPATH__SURVEY__MAX_VIEWS": "3"})
+    lines: list[str] = []
+    final = run_session(bus, "inspect", {"yes": True, "mode": "multi-x", "execute": False},
+                        timeout=120, echo=lines.append)
+    assert final.state == "done", final.message
+    summary = final.outcome["summary"]
+    assert summary["survey_views_captured"] == 3 and "survey_skipped" not in summary
+    assert any("round 1: 3 of" in line for line in lines), lines
+    assert any("round 2: 0 of" in line for line in lines), lines
+    assert any("3 views fused" in line for line in lines), lines
+    assert summary["targets"] > 0 and summary["reachable"] > 0

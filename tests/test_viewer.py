@@ -241,9 +241,12 @@ def test_serve_listens_on_loopback_unless_told(recorded_session: Path) -> None:
             def listening() -> set[tuple[str, int]]:
                 found = set()
                 for proc in psutil.Process(view.pid).children(recursive=True):
-                    for c in proc.net_connections(kind="inet"):
-                        if c.status == psutil.CONN_LISTEN:
-                            found.add((c.laddr.ip, c.laddr.port))
+                    try:
+                        connections = proc.net_connections(kind="inet")
+                    except psutil.NoSuchProcess:  # a helper that ended since it was listed
+                        continue
+                    found.update((c.laddr.ip, c.laddr.port) for c in connections
+                                 if c.status == psutil.CONN_LISTEN)
                 return found
 
             assert wait_until(lambda: any(p == web_port for _, p in listening()), 30.0), \
