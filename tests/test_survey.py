@@ -96,6 +96,12 @@ def test_without_views_the_capture_is_the_fused_cloud():
     up = np.tile([0.0, 0.0, 1.0], (len(capture.points), 1))
     points, _, origin = fuse_survey(capture, [], capture.points, up, SPACING, NoiseConfig())
     assert (origin == -1).all() and len(points) > 0.95 * len(capture.points)
+    # nothing to rank views on (no surface cleaned from the capture): the capture stands
+    view = SurveyCloud.of(_plane(rng, 20000, 0.2, 0.0005), np.array([0.0, 0.0, 0.4]),
+                          np.array([0.0, 0.0, -1.0]), SPACING)
+    alone, _, origin = fuse_survey(capture, [view], np.zeros((0, 3)), np.zeros((0, 3)),
+                                   SPACING, NoiseConfig())
+    assert (origin == -1).all() and len(alone) == len(points)
 
 
 def test_the_object_is_found_again_among_the_fused_clusters():
@@ -203,7 +209,11 @@ def test_a_survey_through_the_sampler_and_the_profiler(make_bus, router):
     assert np.median(error_after) < 0.6 * np.median(error_before)
     capture.put(CaptureRequest(request_id="c1-fused2", samples=1, role="fuse",
                                fuse=["c1", *views], fuse_surface="c1-fused"))
-    assert seen.wait("clusters", 3)[2].request_id == "c1-fused2"
+    again = seen.wait("clusters", 3)[2]
+    # the same captures ranked on the fused cloud's normals, not the capture's: other
+    # sources win some cubes
+    assert again.request_id == "c1-fused2"
+    assert len(again.points) != len(fused.points) or not np.allclose(again.points, fused.points)
     capture.put(CaptureRequest(request_id="c1-lost", samples=1, role="fuse",
                                fuse=["c1", "c1-view-99"]))
     error = seen.wait("error")[0]

@@ -205,7 +205,11 @@ class Evaluator:
         visited = np.zeros((0, 6))
         current, chosen, used = clusters, list(clusters.selected), 0
         for _ in range(cfg.passes):
-            joints, views = self.survey_views(merged, current, chosen)
+            try:
+                joints, views = self.survey_views(merged, current, chosen)
+            except PerceptionError as exc:  # as the session does: the last cloud stands
+                log.warning("no survey views (%s); keeping the cloud before", exc)
+                break
             fresh = new_views(views, visited)[:max(cfg.max_views - len(visited), 0)]
             if not len(fresh):
                 break
@@ -224,8 +228,12 @@ class Evaluator:
                 break
             points, weights, _ = fuse_survey(capture, seen, current.points, current.normals,
                                              params.spacing, self.config.camera.noise)
-            fused = process_cloud(points, merged.viewpoint, merged.view_axis, params,
-                                  weights=weights, visible=True)
+            try:
+                fused = process_cloud(points, merged.viewpoint, merged.view_axis, params,
+                                      weights=weights, visible=True)
+            except PerceptionError as exc:
+                log.warning("the fusion failed (%s); keeping the cloud before it", exc)
+                break
             found = clusters_on(first_object, fused.points, fused.labels, params.eps)
             if not found:  # as the session does: the last cloud that had the object stands
                 log.warning("the fused cloud has no cluster on the object chosen in the "

@@ -101,6 +101,9 @@ def fuse_survey(capture: SurveyCloud, views: list[SurveyCloud], surface: np.ndar
     (`SurveyCloud.expected_noise` at the nearest surface normal); elsewhere the capture's.
     A source's voxel counts in the cube of the surface point nearest it, so the voxels on
     either side of a cube's face that one surface holds are chosen together."""
+    if len(surface) == 0:  # nothing to rank the views on: the capture's own, as it saw it
+        visible = line_of_sight(capture.points, capture.viewpoint, capture.view_axis, spacing)
+        return capture.points[visible], capture.weights[visible], np.full(len(visible), -1)
     cube = CUBE_VOXELS * spacing
     surface_keys = _keys(np.floor(surface / cube).astype(np.int64))
     near = np.unique(surface_keys)

@@ -193,70 +193,75 @@ class InspectionSession:
                              "is unknown")
         capture_q = joint_positions(state)
         first_object = self._object_parts[-1][0]
-        base, found, captured, moved = rid, chosen, [], False
+        base, found, captured, fused_views, moved = rid, chosen, [], 0, False
         visited = np.zeros((0, 6))
+        why = ""
         for round_ in range(1, cfg.survey.passes + 1):
             self.report("survey", f"round {round_}: planning survey views at "
                         f"{cfg.survey.standoff:.2f} m", 0.36)
             try:
                 views, plan = self._survey_views(base, mode, found, iteration)
-            except StepFailed as exc:  # nothing to survey: the last cloud is profiled
+            except StepFailed as exc:
                 why = f"no survey views ({exc.service}: {exc.reason})"
-                if round_ == 1:
-                    return self._survey_skipped(why, t0, rid, chosen)
-                log.warning("[survey] round %d: %s; keeping round %d", round_, why, round_ - 1)
                 break
             reach = np.flatnonzero(plan.reachable)
             T = pose7_to_matrix(views.camera_poses[reach])
             seen_from = np.hstack([T[:, :3, 3], T[:, :3, 2]])
             fresh = new_views(seen_from, visited)[:max(cfg.survey.max_views - len(visited), 0)]
-            for key, count in (("survey_views", len(plan.q)),  # over auto mode's iterations
-                               ("survey_views_reachable", int(plan.reachable.sum()))):
+            # a later round counts the views it adds, not its plan's repeats of those taken
+            planned, reachable = ((len(plan.q), len(reach)) if round_ == 1
+                                  else (len(fresh), len(fresh)))
+            for key, count in (("survey_views", planned),  # over auto mode's iterations
+                               ("survey_views_reachable", reachable)):
                 self.summary[key] = self.summary.get(key, 0) + count
             self.report("survey", f"round {round_}: {len(fresh)} of {len(plan.q)} survey "
                         f"views to visit ({len(reach) - len(fresh)} reachable ones taken "
                         "already or past survey.max_views)", 0.37)
             if not len(fresh):
+                why = "no view captured" if round_ == 1 else ""
                 break
             visited = np.vstack([visited, seen_from[fresh]])
             moved = True
-            captured += self._survey_captures(base, plan, reach[fresh], samples, iteration)
-            if not captured:
+            try:
+                taken = self._survey_captures(base, plan, reach[fresh], samples, iteration)
+            except StepFailed as exc:
+                if round_ == 1:  # the arm stands somewhere unplanned: the session stops
+                    raise
+                why = f"moving to a survey view failed ({exc.service}: {exc.reason})"
+                break
+            self.summary["survey_views_captured"] = (
+                self.summary.get("survey_views_captured", 0) + len(taken))
+            if not taken:
+                why = "no view captured"
                 break
             fused = f"{rid}-fused" if round_ == 1 else f"{rid}-fused{round_}"
             try:
-                clusters = self._fuse(fused, [rid, *captured], base, iteration)
-            except StepFailed as exc:  # the fusion failed: the last cloud still stands
+                clusters = self._fuse(fused, [rid, *captured, *taken], base, iteration)
+            except StepFailed as exc:
                 why = f"the fusion failed ({exc.service}: {exc.reason})"
-                if round_ == 1:
-                    self.move_to(q=capture_q.tolist(), step="survey")
-                    return self._survey_skipped(why, t0, rid, chosen)
-                log.warning("[survey] round %d: %s; keeping round %d", round_, why, round_ - 1)
                 break
             on = clusters_on(first_object, clusters.points, clusters.labels, cfg.pipeline.eps)
-            if not on:  # the object cannot be told in the fused cloud: keep the last
+            if not on:  # the object cannot be told in the fused cloud
                 why = (f"the fused cloud has no cluster on the object chosen in the first "
                        f"capture ({len(clusters.ids)} clusters)")
-                if round_ == 1:
-                    self.move_to(q=capture_q.tolist(), step="survey")
-                    return self._survey_skipped(why, t0, rid, chosen)
-                log.warning("[survey] round %d: %s; keeping round %d", round_, why, round_ - 1)
                 break
+            captured += taken
+            fused_views = len(captured)
             on_object = np.isin(clusters.labels, on)
             self._object_parts[-1] = (clusters.points[on_object], clusters.normals[on_object])
             base, found = fused, on
-            self.report("survey", f"round {round_}: {len(captured)} views fused: "
+            self.report("survey", f"round {round_}: {fused_views} views fused: "
                         f"{len(clusters.points)} voxels; object: clusters {on}", 0.38,
-                        survey_views=len(captured), selected=on)
-        self.summary["survey_views_captured"] = (self.summary.get("survey_views_captured", 0)
-                                                 + len(captured))
+                        survey_views=fused_views, selected=on)
         if moved:  # the path is planned from where the capture was taken, as without
             self.move_to(q=capture_q.tolist(), step="survey")
-        if base == rid:
-            return self._survey_skipped("no view captured", t0, rid, chosen)
+        if base == rid:  # nothing to survey, or nothing came of it: the first capture
+            return self._survey_skipped(why, t0, rid, chosen)
+        if why:
+            log.warning("[survey] %s; keeping the %d views fused before", why, fused_views)
         ms = self._timed("survey", t0)
-        self.report("survey", f"{len(captured)} views fused in {ms / 1e3:.1f} s; object: "
-                    f"clusters {found}", 0.38, survey_views=len(captured), selected=found)
+        self.report("survey", f"{fused_views} views fused in {ms / 1e3:.1f} s; object: "
+                    f"clusters {found}", 0.38, survey_views=fused_views, selected=found)
         return base, found
 
     def _survey_views(self, base: str, mode: str, chosen: list[int], iteration: int
