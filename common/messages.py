@@ -537,18 +537,29 @@ class PointCloud(Message):
 
 @dataclass(kw_only=True)
 class ProfileRequest(Message):
-    """Choose the object clusters and the profile mode for the newest clusters."""
+    """Profile clusters `cluster_ids` of capture `capture_id` in `mode`.
+
+    The profiles and their targets answer under `request_id`; `capture_id` empty: the
+    request id names the capture too. Two requests about one capture (a survey's views,
+    then the inspection's profiles) carry ids of their own, so that a late answer to one is
+    never taken for the other."""
 
     TYPE = "ProfileRequest"
-    VERSION = 2  # 2: deadline_s
+    VERSION = 3  # 2: deadline_s; 3: capture_id
     OLDEST_VERSION = 1
-    request_id: str  # the capture's request id
+    request_id: str
     mode: str = "centre-x"
     cluster_ids: list[int] = field(default_factory=list)  # empty: centred or cluster_idx
     session_id: str = ""
     iteration: int = 0
     parameters: Params = field(default_factory=dict)  # per-request overrides
     deadline_s: float = 0.0  # the sender waits this long from sending; 0: the session's
+    capture_id: str = ""
+
+    @property
+    def capture(self) -> str:
+        """The id of the capture whose clusters are profiled."""
+        return self.capture_id or self.request_id
 
     def validate(self) -> None:
         _check_deadline(self)

@@ -242,7 +242,10 @@ def test_capture_to_profiles_over_the_bus_with_debug_stages(make_bus, router):
     request.put(ProfileRequest(request_id="c1", mode="multi-x", session_id="s1", iteration=2))
     request.put(ProfileRequest(request_id="c1", mode="centre-y",
                                parameters={"spacing": 0.02}))
-    first, second = seen.wait("profiles", 2)
+    # a request with an id of its own about capture c1 (the survey's views) answers under it
+    request.put(ProfileRequest(request_id="c1-views", capture_id="c1", mode="multi-x"))
+    first, second, third = seen.wait("profiles", 3)
+    assert third.request_id == "c1-views" and np.array_equal(third.points, first.points)
     assert first.mode == "multi-x" and first.session_id == "s1" and first.iteration == 2
     # the object's voxels the profiles came from travel with them (the views strategy's
     # patches): the selected cluster's
@@ -315,7 +318,7 @@ def test_degenerate_input_is_reported_never_a_crash(make_bus, router):
     text = "\n".join(sorted(reasons))
     for want in ("blank: no valid depth", "sparse: no cluster", "cluster ids [4] do not exist",
                  "is not one of", "spacing", "at least 2", "do not exist (the object has",
-                 "sparse: no clusters for request"):
+                 "sparse: no clusters for capture"):
         assert want in text, text
     # A failed capture is not remembered: asked for again, it is tried (and reported) again.
     capture.put(CaptureRequest(request_id="blank", samples=1))

@@ -88,11 +88,11 @@ class ProfilerService:
                            accept=lambda received: received.request_id in self._coming)
         self.bus.subscribe(self.keys.cloud, PointCloud, self._on_cloud)
         threading.Thread(target=self._expire, name="profiler-expire", daemon=True).start()
-        # A request id names the capture: several requests (modes, clusters, overrides)
-        # may ask about one, and only the same request twice is a duplicate.
+        # Several requests (modes, clusters, overrides) may ask about one capture under
+        # one id, and only the same request twice is a duplicate.
         self.admission = self.bus.commands(
             self.keys.profile_request, ProfileRequest, self._on_request,
-            identity=lambda r: repr((r.request_id, r.mode, r.cluster_ids,
+            identity=lambda r: repr((r.request_id, r.capture, r.mode, r.cluster_ids,
                                      sorted(r.parameters.items()))))
 
     def stop(self) -> None:
@@ -126,8 +126,8 @@ class ProfilerService:
         who waits for them."""
         with self._cond:
             self._coming.pop(request_id, None)
-            ready = [r for _, r in self._parked if r.request_id == request_id]
-            self._parked = [(d, r) for d, r in self._parked if r.request_id != request_id]
+            ready = [r for _, r in self._parked if r.capture == request_id]
+            self._parked = [(d, r) for d, r in self._parked if r.capture != request_id]
         for request in ready:
             self._on_request(request)
         self._try_fusions()
@@ -141,7 +141,7 @@ class ProfilerService:
                 for rid in [rid for rid, d in self._coming.items() if d <= now]:
                     del self._coming[rid]
                 late = [(d, r) for d, r in self._parked
-                        if d <= now or r.request_id not in self._coming]
+                        if d <= now or r.capture not in self._coming]
                 self._parked = [p for p in self._parked if p not in late]
                 due = min([d for d, _ in self._parked] + list(self._coming.values())
                           + [d for d, _ in self._fusions], default=now + 1.0)
@@ -321,7 +321,7 @@ class ProfilerService:
     def _on_request(self, request: ProfileRequest) -> None:
         deadline = time.monotonic() + (request.deadline_s or self.config.session.step_timeout_s)
         with self._cond:
-            coming = request.request_id in self._coming
+            coming = request.capture in self._coming
             waiting = len(self._parked)
             if coming and waiting < self.config.admission.queue:
                 self._parked.append((deadline, request))
@@ -344,14 +344,14 @@ class ProfilerService:
             raise ConfigError(f"ProfileRequest.{exc}") from None
         mode = parse_mode(request.mode)
         with self._cond:
-            entry = self._entries.get(request.request_id)
-            failed = request.request_id in self._failed
+            entry = self._entries.get(request.capture)
+            failed = request.capture in self._failed
             known = ", ".join(self._entries) or "none"
         if failed:
-            raise PerceptionError(f"no clusters for request {request.request_id!r}: its "
+            raise PerceptionError(f"no clusters for capture {request.capture!r}: its "
                                   "cloud gave none (reported on the cloud key)")
         if entry is None:
-            raise PerceptionError(f"no clusters for request {request.request_id!r}, and no "
+            raise PerceptionError(f"no clusters for capture {request.capture!r}, and no "
                                   f"capture of that id on the way (known: {known})")
         if any(getattr(params, k) != getattr(entry.params, k) for k in CLOUD_PARAMETERS):
             entry = self.cluster(entry.cloud, params)

@@ -270,13 +270,16 @@ class InspectionSession:
         `base`, and their IK plan."""
         cfg = self.config
         began = time.monotonic()
+        # an id of its own, so that a late answer is never taken for the inspection's
+        # targets; no session id, so that auto mode does not stitch the views onto its path
+        rid = f"{base}-views"
         request = m.ProfileRequest(
-            request_id=base, mode=mode, cluster_ids=chosen, iteration=iteration,
+            request_id=rid, capture_id=base, mode=mode, cluster_ids=chosen, iteration=iteration,
             parameters={"strategy": "views", "z_offset": cfg.survey.standoff},
             deadline_s=cfg.session.step_timeout_s)
-        self.requests.call("survey", "profiler", m.Profiles, base,
+        self.requests.call("survey", "profiler", m.Profiles, rid,
                            lambda: self._profile.put(request), resend=False)
-        views = self.requests.call("survey", "targets", m.InspectionTargets, base,
+        views = self.requests.call("survey", "targets", m.InspectionTargets, rid,
                                    lambda: None, resend=False, since=began,
                                    again=lambda: self._profile.put(request))
         return views, self.check_ik(views, record=False)
