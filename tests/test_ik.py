@@ -205,3 +205,20 @@ def test_a_target_reached_only_through_a_reconfiguration_inside_its_profile_is_l
         ik.reasons[2]
     assert "2.50 rad from target 4" in ik.reasons[5]
     assert drop_lone_reconfigurations(ik, poses, profiles) == 0  # nothing lone is left
+
+
+def test_a_reconfiguration_is_a_joint_change_beyond_what_the_camera_turn_needs():
+    """Around a pipe, neighbours' optical axes differ by some 25 degrees and their joints
+    by up to 0.8 rad on one branch: not a reconfiguration, so the branch choice does not
+    spend its passes on them; 1.9 rad there is one, and so is 0.6 rad without a turn."""
+    from services.motion.plan import reconfigured
+
+    down = np.array([[0.0, 0.0, -1.0]] * 3)
+    turn = np.radians(25.0)
+    tilted = np.array([[np.sin(turn), 0.0, -np.cos(turn)]] * 3)
+    q_from = np.zeros((3, 7))
+    q_to = np.zeros((3, 7))
+    q_to[:, 4] = [0.8, 1.9, 0.45]
+    assert reconfigured(q_from, q_to, down, tilted).tolist() == [False, True, False]
+    q_to[:, 4] = [0.6, 0.4, -0.6]
+    assert reconfigured(q_from, q_to, down, down).tolist() == [True, False, True]

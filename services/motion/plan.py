@@ -48,8 +48,17 @@ def unreachable_summary(ik: IkResult, limit: int = 5) -> str:
     return f"{len(bad)} of {len(ik)} targets unreachable ({shown}{more})"
 
 
-BRANCH_JUMP_RAD = 0.5  # a larger single-joint change between neighbours is a reconfiguration
-BRANCH_PASSES = 8
+BRANCH_JUMP_RAD = 0.5  # a larger single-joint change, beyond the camera's turn, reconfigures
+
+
+def reconfigured(q_from: np.ndarray, q_to: np.ndarray, axes_from: np.ndarray,
+                 axes_to: np.ndarray) -> np.ndarray:
+    """Whether each move q_from[i] -> q_to[i] is a reconfiguration: a single joint changes
+    by more than BRANCH_JUMP_RAD plus twice the angle the optical axis turns between the
+    two targets (a wrist turns with the camera; around a pipe, neighbours' axes differ
+    by some 25 degrees and the joints by up to 0.8 rad without any change of branch)."""
+    turn = np.arccos(np.clip(np.einsum("ij,ij->i", axes_from, axes_to), -1.0, 1.0))
+    return np.abs(q_to - q_from).max(axis=1) > BRANCH_JUMP_RAD + 2.0 * turn
 
 
 def choose_branches(solver: IkSolver, poses: np.ndarray, ik: IkResult, frame: str,
@@ -62,18 +71,20 @@ def choose_branches(solver: IkSolver, poses: np.ndarray, ik: IkResult, frame: st
     Solving the targets before such a jump backwards, seeded from the new branch, puts
     the earlier targets on it too. The new solutions are kept when they reach back to the
     start of its profile (the reconfiguration then happens between profiles, or on the
-    approach) with every one of those targets still reachable.
+    approach) with every one of those targets still reachable. Each reconfiguration is
+    tried once, in path order.
     """
     profiles = np.zeros(len(ik), np.int64) if profile_ids is None else np.asarray(profile_ids)
+    axes = pose7_to_matrix(poses)[:, :3, 2]
     tried: set[int] = set()
     moved = 0
-    for _ in range(BRANCH_PASSES):
+    while True:
         visited = np.flatnonzero(ik.reachable)
         if len(visited) < 2:
             break
-        jumps = np.abs(np.diff(ik.q[visited], axis=0)).max(axis=1)
-        inside = profiles[visited[1:]] == profiles[visited[:-1]]
-        bad = [k for k in np.flatnonzero((jumps > BRANCH_JUMP_RAD) & inside)
+        a, b = visited[:-1], visited[1:]
+        jumps = reconfigured(ik.q[a], ik.q[b], axes[a], axes[b])
+        bad = [k for k in np.flatnonzero(jumps & (profiles[b] == profiles[a]))
                if int(visited[k + 1]) not in tried]
         if not bad:
             break
@@ -84,12 +95,12 @@ def choose_branches(solver: IkSolver, poses: np.ndarray, ik: IkResult, frame: st
         earlier = before[np.cumprod(profiles[before] == profiles[after]).astype(bool)]
         back = solver.solve_path(poses[earlier], frame, ik.q[after], free_roll)
         # the whole rest of the profile on the new branch, never half of it (which would
-        # only move the jump), and no new jump on the way
-        if not back.reachable.all() or not _smooth_chain(
-                back.q[::-1], ik.q[after], profiles[earlier[::-1]], profiles[after]):
+        # only move the jump), and no new reconfiguration on the way
+        chain, q_chain = np.r_[earlier[::-1], after], np.vstack([back.q[::-1], ik.q[after]])
+        if not back.reachable.all() or reconfigured(q_chain[:-1], q_chain[1:],
+                                                    axes[chain[:-1]], axes[chain[1:]]).any():
             continue
-        reach = len(earlier)
-        for n, t in enumerate(earlier[:reach]):
+        for n, t in enumerate(earlier):
             ik.q[t] = back.q[n]
             ik.position_error_mm[t] = back.position_error_mm[n]
             ik.orientation_error_deg[t] = back.orientation_error_deg[n]
@@ -104,10 +115,8 @@ def drop_lone_reconfigurations(ik: IkResult, poses: np.ndarray,
     """Mark unreachable, with the reason, each target that its profile reaches only through
     a wrist reconfiguration while the profile on its other side goes on without one: its
     neighbours in the profile (before and after it, or the two on its one side at an end)
-    reach each other without one, and it lies farther from them. A change of
-    configuration is a reconfiguration when it exceeds BRANCH_JUMP_RAD plus twice the
-    angle the optical axis turns between the two targets (a wrist turns with the camera;
-    on a wavy surface neighbours' axes differ by tens of degrees). Such a target (one
+    reach each other without one (`reconfigured`), and it lies farther from them. Such a
+    target (one
     normal turned past what the branch reaches, at a sharp edge) would swing the arm
     through a far configuration and back between neighbours. Returns how many."""
     if profile_ids is None:
@@ -119,8 +128,7 @@ def drop_lone_reconfigurations(ik: IkResult, poses: np.ndarray,
     axes = pose7_to_matrix(np.asarray(poses, dtype=float)[visited])[:, :3, 2]
 
     def far(a: np.ndarray, b: np.ndarray) -> np.ndarray:  # a reconfiguration from a to b
-        turn = np.arccos(np.clip(np.einsum("ij,ij->i", axes[a], axes[b]), -1.0, 1.0))
-        return np.abs(q[b] - q[a]).max(axis=1) > BRANCH_JUMP_RAD + 2.0 * turn
+        return reconfigured(q[a], q[b], axes[a], axes[b])
 
     k = np.arange(1, len(visited) - 1)
     before = profile[k - 1] == profile[k]
@@ -146,15 +154,6 @@ def drop_lone_reconfigurations(ik: IkResult, poses: np.ndarray,
             f"neighbours ({float(np.abs(q[n] - q[neighbour]).max()):.2f} rad from target "
             f"{int(visited[neighbour])}), which reach each other without one")
     return int(lone.sum())
-
-
-def _smooth_chain(chain: np.ndarray, q_next: np.ndarray, chain_profiles: np.ndarray,
-                  next_profile: int) -> bool:
-    """No reconfiguration between neighbours of one profile along chain + q_next."""
-    q = np.vstack([chain, q_next])
-    p = np.r_[chain_profiles, next_profile]
-    jumps = np.abs(np.diff(q, axis=0)).max(axis=1)
-    return not np.any(jumps[p[1:] == p[:-1]] > BRANCH_JUMP_RAD)
 
 
 def _drop_colliding_moves(solver: IkSolver, ik: IkResult, q_start: np.ndarray
