@@ -38,13 +38,16 @@ FAIL_WITHIN_S = 10.0
 
 
 def stack_env(config: Config, tmp: Path, **extra: Any) -> dict[str, str]:
-    """Environment for a test stack: its own port and directories, fast simulated motion."""
+    """Environment for a test stack: its own port and directories, fast simulated motion,
+    and no survey (its views, captures and fusion are tested in tests/test_survey.py and
+    the demo's end-to-end test; here they would only double each inspection's time)."""
     env = bus_env_for(config)
     env.update({"SURFPATH__RECORDER__DIRECTORY": json.dumps(str(tmp / "rec")),
                 "SURFPATH__SESSION__PATHS_DIRECTORY": json.dumps(str(tmp / "paths")),
                 "SURFPATH__SHOTS__DIRECTORY": json.dumps(str(tmp / "inspections")),
                 "SURFPATH__SESSION__STEP_TIMEOUT_S": "20",
-                "SURFPATH__MOTION__SIM_SPEED": "20.0"})
+                "SURFPATH__MOTION__SIM_SPEED": "20.0",
+                "SURFPATH__SURVEY__ENABLED": "false"})
     env.update({f"SURFPATH__{k.upper().replace('.', '__')}": json.dumps(v)
                 for k, v in extra.items()})
     return env
