@@ -262,3 +262,91 @@ def test_survey_max_views_bounds_the_views_of_every_round(stack_factory):
     assert any("round 2: 0 of" in line for line in lines), lines
     assert any("3 views fused" in line for line in lines), lines
     assert summary["targets"] > 0 and summary["reachable"] > 0
+
+
+def test_a_fused_cloud_that_cannot_be_profiled_leaves_the_first_capture(make_bus, router):
+    """Where the survey's fused cloud gives no profiles (here a profiler that refuses it),
+    the session profiles the first capture instead, reports why, and completes: the
+    survey only ever adds to what one capture gives. Every service runs in this process,
+    on a real bus."""
+    import threading
+
+    from services.camera.service import _factory as camera_factory
+    from services.motion.service import MotionService
+    from services.profiler.profiles import ProfileError
+    from services.session.controller import InspectionSession
+    from services.session.requests import Inbox
+    from services.targets.service import TargetsService
+
+    config = load_config(overrides=[*_bus_overrides(router), 'camera.scene="sphere"',
+                                    "motion.sim_speed=50", "shots.enabled=false",
+                                    "session.step_timeout_s=20", "survey.passes=1"], env={})
+    camera = camera_factory(make_bus("camera", config), config,
+                            type("Args", (), {"scene": None, "backend": None, "bag": None}))
+    motion = MotionService(make_bus("motion", config), config, scene="sphere")
+    sampler, profiler = start_services(make_bus, config)
+    targets = TargetsService(make_bus("targets", config), config)
+    for service in (camera, motion, targets):
+        service.start()
+    profile = profiler.profiles
+    refused: list[str] = []
+
+    def profiles(request: ProfileRequest):
+        if "-fused" in request.capture and request.capture == request.request_id:
+            refused.append(request.request_id)
+            raise ProfileError("no slice across x has two points")
+        return profile(request)
+
+    profiler.profiles = profiles
+    try:
+        bus = make_bus("session", config)
+        bus.track_alive()
+        inbox = Inbox(bus)
+        inbox.expect("s1")
+        session = InspectionSession(bus, config, inbox, "s1", lambda s: None,
+                                    lambda *a: "yes", threading.Event())
+        time.sleep(0.5)  # the session's bus sees the services
+        summary = session.run({"yes": True, "mode": "multi-x", "execute": False,
+                               "save": False})
+        session.close()
+    finally:
+        for service in (camera, motion, targets, sampler, profiler):
+            service.stop()
+    assert refused == ["s1-0-fused"]  # the views were profiled; the fused cloud was not
+    assert summary["survey_views_captured"] > 0
+    assert summary["survey_skipped"].startswith("profiling the survey's fused cloud failed "
+                                                "(profiler: ")
+    assert "no slice across x" in summary["survey_skipped"]
+    assert summary["targets"] > 0 and summary["reachable"] > 0
+
+
+def test_the_evaluation_profiles_the_first_capture_when_the_fused_cloud_fails(monkeypatch):
+    """`surfpath eval` mirrors the session: a fused cloud that gives no profiles leaves
+    the first capture's, and the run is scored on them."""
+    import services.evaluation.pipeline as evaluation
+    from services.profiler.profiles import ProfileError
+
+    config = load_config(overrides=["survey.passes=1"], env={})
+    evaluator = Evaluator(load_scene("sphere"), config, "multi-x", 1)
+    fused: list[object] = []
+    survey, profile = evaluator.survey, evaluation.profile
+
+    def surveyed(*args):
+        out = survey(*args)
+        fused.append(out[0])
+        return out
+
+    after: list[object] = []
+
+    def profiled(clusters, *args, **kwargs):
+        if fused and clusters is fused[0]:
+            raise ProfileError("no slice across x has two points")
+        if fused:
+            after.append(clusters)
+        return profile(clusters, *args, **kwargs)
+
+    evaluator.survey = surveyed
+    monkeypatch.setattr(evaluation, "profile", profiled)
+    result = evaluator.run(0, 0)
+    assert result.survey_views > 0 and result.targets > 0
+    assert len(after) == 1 and after[0] is not fused[0]  # the first capture's clusters

@@ -260,13 +260,21 @@ class Evaluator:
         merged = merge_samples(frames, clouds, params, sampler_timings)
         t_sampled = time.perf_counter()
         clusters = process_cloud(merged.points, merged.viewpoint, merged.view_axis, params)
-        chosen, survey_views = list(clusters.selected), 0
+        first, chosen, survey_views = clusters, list(clusters.selected), 0
         t_survey = time.perf_counter()
         if self.config.survey.enabled:
             clusters, chosen, survey_views = self.survey(merged, clusters,
                                                          frames[0].stamp + 1.0)
         t_survey = time.perf_counter() - t_survey
-        profiles, _ = profile(clusters, self.mode, chosen, params)
+        try:
+            profiles, _ = profile(clusters, self.mode, chosen, params)
+        except PerceptionError as exc:  # as the session does: the first capture instead
+            if clusters is first:
+                raise
+            log.warning("profiling the survey's fused cloud failed (%s); profiling the "
+                        "first capture", exc)
+            clusters, chosen = first, list(first.selected)
+            profiles, _ = profile(clusters, self.mode, chosen, params)
         t2 = time.perf_counter()
         object_points = int(np.isin(clusters.labels, chosen).sum())
         if not profiles:

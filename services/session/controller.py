@@ -341,6 +341,20 @@ class InspectionSession:
         self._timed("survey", t0)
         return rid, chosen
 
+    def _unsurveyed(self, exc: StepFailed, first: tuple[str, list[int], tuple[np.ndarray,
+                                                                            np.ndarray]]
+                    ) -> tuple[str, list[int]]:
+        """The survey's fused cloud could not be profiled, or its targets made: the first
+        capture `first` (its id, object clusters and object points) is profiled instead,
+        reported and in the summary, as when the survey finds nothing."""
+        rid, chosen, parts = first
+        why = f"profiling the survey's fused cloud failed ({exc.service}: {exc.reason})"
+        log.warning("[survey] %s; profiling the first capture", why)
+        self._object_parts[-1] = parts
+        self.report("survey", f"{why}; profiling the first capture", 0.38, survey_skipped=why)
+        self.summary["survey_skipped"] = why
+        return rid, chosen
+
     def _move_to_target(self, rid: str, plan: m.MotionPlan, i: int, timeout: float,
                         step: str, sweep_from: int = -1) -> m.MotionResult:
         """Move the arm to target i of `plan` (through its targets from `sweep_from`); the
@@ -815,13 +829,24 @@ class InspectionSession:
             self.capture(rid, samples, iteration)
             chosen = self.clusters(rid, cluster_ids, interactive and iteration == 0,
                                    capture_began)
+            first = (rid, chosen, self._object_parts[-1])
             if cfg.survey.enabled and cfg.camera.backend == "bag":
                 self.summary["survey_skipped"] = ("camera.backend bag plays recorded frames, "
                                                   "which do not follow the arm")
             elif cfg.survey.enabled:
                 capture_began = time.monotonic()
                 rid, chosen = self.survey(rid, mode, chosen, samples, iteration)
-            targets = self.profiles_and_targets(rid, mode, chosen, iteration, capture_began)
+            counted = {k: self.summary.get(k, 0) for k in ("profiles", "profile_points")}
+            try:
+                targets = self.profiles_and_targets(rid, mode, chosen, iteration,
+                                                    capture_began)
+            except StepFailed as exc:
+                if rid == first[0]:
+                    raise
+                self.summary.update(counted)  # the fused cloud's profiles do not count
+                rid, chosen = self._unsurveyed(exc, first)
+                targets = self.profiles_and_targets(rid, mode, chosen, iteration,
+                                                    capture_began)
             plan = self.check_ik(_tail(targets, executed))
             joints.append(np.where(plan.reachable[:, None], plan.q, np.nan))
             unreachable += [{"target": executed + i, "reason": r}
