@@ -164,3 +164,20 @@ def test_eval_all_reports_a_scene_that_fails_and_scores_the_next(
     assert "no valid depth" in scenes["ball"]["failed"]
     assert scenes["sheet"]["targets"] > 0
     assert "| ball | None | failed: " in printed
+
+
+def test_the_held_out_shapes_are_written_as_loadable_scenes(tmp_path):
+    """`surfpath eval heldout` scores shapes that are not shipped: each is written as a
+    fine STL and a scene file that loads, with one object to inspect, in the arm's view."""
+    from common.scene import load_scene, scene_names
+    from services.evaluation.heldout import SHAPES, write_heldout
+
+    scenes = write_heldout(tmp_path)
+    assert [s.stem for s in scenes] == list(SHAPES)
+    assert not set(SHAPES) & set(scene_names())
+    for path in scenes:
+        scene = load_scene(path)
+        (target,) = [o for o in scene.objects if o.role == "object"]
+        assert len(target.mesh.triangles) >= 1000 or path.stem == "turned_box", path
+        lo, hi = target.mesh.get_min_bound(), target.mesh.get_max_bound()
+        assert 0.25 < (lo[0] + hi[0]) / 2 < 0.6 and lo[2] >= -1e-6, (path, lo, hi)

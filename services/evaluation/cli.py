@@ -8,6 +8,8 @@
                   [--json OUT.json]
     surfpath eval strategies [--scenes NAME ...] [--runs N] [--seed K] [--config FILE]
                   [--set k=v] [--json OUT.json]
+    surfpath eval heldout --out DIR [--runs N] [--seed K] [--config FILE] [--set k=v]
+                  [--json OUT.json]
 """
 
 from __future__ import annotations
@@ -243,8 +245,28 @@ def strategies_main(argv: list[str]) -> int:
     return 0
 
 
+@command("surfpath eval heldout", USAGE_ERRORS)
+def heldout_main(argv: list[str]) -> int:
+    """The held-out shapes (services/evaluation/heldout.py) written into --out, then
+    `surfpath eval all` on them with the remaining arguments."""
+    from services.evaluation.heldout import write_heldout
+
+    parser = argparse.ArgumentParser(
+        prog="surfpath eval heldout",
+        description="write free-form shapes that are not shipped scenes into DIR and score "
+                    "them as `surfpath eval all` does (its other options apply)")
+    parser.add_argument("--out", required=True, metavar="DIR",
+                        help="directory for the shapes' meshes and scene files")
+    args, rest = parser.parse_known_args(argv)
+    scenes = write_heldout(Path(args.out))
+    print(f"[eval heldout] {len(scenes)} shapes written to {args.out}", flush=True)
+    return all_main(["--scenes", *map(str, scenes), *rest])
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    if argv and argv[0] == "heldout":
+        return heldout_main(argv[1:])
     if argv and argv[0] == "strategies":
         return strategies_main(argv[1:])
     if argv and argv[0] == "thesis-table":
