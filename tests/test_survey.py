@@ -314,7 +314,7 @@ def test_a_fused_cloud_that_cannot_be_profiled_leaves_the_first_capture(make_bus
             service.stop()
     assert refused == ["s1-0-fused"]  # the views were profiled; the fused cloud was not
     assert summary["survey_views_captured"] > 0
-    assert summary["survey_skipped"].startswith("profiling the survey's fused cloud failed "
+    assert summary["survey_skipped"].startswith("the survey's fused cloud gave no profiles "
                                                 "(profiler: ")
     assert "no slice across x" in summary["survey_skipped"]
     assert summary["targets"] > 0 and summary["reachable"] > 0
@@ -328,11 +328,12 @@ def test_the_evaluation_profiles_the_first_capture_when_the_fused_cloud_fails(mo
 
     config = load_config(overrides=["survey.passes=1"], env={})
     evaluator = Evaluator(load_scene("sphere"), config, "multi-x", 1)
-    fused: list[object] = []
+    first, fused = [], []
     survey, profile = evaluator.survey, evaluation.profile
 
-    def surveyed(*args):
-        out = survey(*args)
+    def surveyed(merged, clusters, stamp):
+        out = survey(merged, clusters, stamp)
+        first.append(clusters)
         fused.append(out[0])
         return out
 
@@ -349,4 +350,4 @@ def test_the_evaluation_profiles_the_first_capture_when_the_fused_cloud_fails(mo
     monkeypatch.setattr(evaluation, "profile", profiled)
     result = evaluator.run(0, 0)
     assert result.survey_views > 0 and result.targets > 0
-    assert len(after) == 1 and after[0] is not fused[0]  # the first capture's clusters
+    assert fused[0] is not first[0] and after == first  # the first capture's clusters

@@ -271,7 +271,7 @@ class Evaluator:
         except PerceptionError as exc:  # as the session does: the first capture instead
             if clusters is first:
                 raise
-            log.warning("profiling the survey's fused cloud failed (%s); profiling the "
+            log.warning("the survey's fused cloud gave no profiles (%s); profiling the "
                         "first capture", exc)
             clusters, chosen = first, list(first.selected)
             profiles, _ = profile(clusters, self.mode, chosen, params)

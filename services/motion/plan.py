@@ -49,6 +49,9 @@ def unreachable_summary(ik: IkResult, limit: int = 5) -> str:
 
 
 BRANCH_JUMP_RAD = 0.5  # a larger single-joint change, beyond the camera's turn, reconfigures
+# At most this many reconfigurations are tried per plan, each an IK solve over the rest of
+# its profile: a bound on the planning time (the wave sheet's plan has 15).
+BRANCH_TRIES = 64
 
 
 def reconfigured(q_from: np.ndarray, q_to: np.ndarray, axes_from: np.ndarray,
@@ -72,13 +75,13 @@ def choose_branches(solver: IkSolver, poses: np.ndarray, ik: IkResult, frame: st
     the earlier targets on it too. The new solutions are kept when they reach back to the
     start of its profile (the reconfiguration then happens between profiles, or on the
     approach) with every one of those targets still reachable. Each reconfiguration is
-    tried once, in path order.
+    tried once, in path order, up to BRANCH_TRIES.
     """
     profiles = np.zeros(len(ik), np.int64) if profile_ids is None else np.asarray(profile_ids)
     axes = pose7_to_matrix(poses)[:, :3, 2]
     tried: set[int] = set()
     moved = 0
-    while True:
+    while len(tried) < BRANCH_TRIES:
         visited = np.flatnonzero(ik.reachable)
         if len(visited) < 2:
             break

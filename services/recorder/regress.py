@@ -167,9 +167,10 @@ class Regression:
         request = ps.request
         if step.clusters is not None and request.cluster_ids == step.clusters.selected:
             request = m.ProfileRequest(**{**vars(request), "cluster_ids": list(clusters.selected)})
+        answer = request.request_id  # the capture's, or the request's own (a survey's views)
         self._profile.put(request)
         try:
-            profiles = self._wait(m.Profiles, rid, "profiles from the profiler")
+            profiles = self._wait(m.Profiles, answer, "profiles from the profiler")
         except StepError as exc:
             out.rows.append(_failed(rid, name, "profile points", len(ps.profiles.points), exc))
             return False
@@ -179,7 +180,8 @@ class Regression:
                                   status=c.NOT_RECORDED))
             return True
         try:
-            targets = self._wait(m.InspectionTargets, rid, "targets from the targets service")
+            targets = self._wait(m.InspectionTargets, answer,
+                                 "targets from the targets service")
         except StepError as exc:
             out.rows.append(_failed(rid, targets_step, "targets", len(ps.targets.camera_poses),
                                     exc))

@@ -112,9 +112,11 @@ def read_steps(path: str | Path, keys: Keys = Keys()) -> RecordedSession:
     The recorder writes messages as they reach it: those of one service in the order it
     sent them, but not those of different services (a profile request may be on file
     after the profiles it led to). So each kind is collected per request id and matched
-    by its index: the k-th profiles answer the k-th request, the k-th targets are made
-    from the k-th profiles, the k-th plan checks the k-th targets (profiles beyond the
-    last request are kept as `unrequested`). Joint states and plans
+    by its index: the k-th profiles answer the k-th request of that id, the k-th targets
+    are made from the k-th profiles, the k-th plan checks the k-th targets (profiles
+    beyond the last request are kept as `unrequested`). A profile request belongs to the
+    capture it names (`ProfileRequest.capture`: a survey's views are asked under an id of
+    their own), its answers to its own id. Joint states and plans
     both come from the motion service, so the last joint state before a plan is the one
     its IK started from."""
     k = keys
@@ -144,6 +146,9 @@ def read_steps(path: str | Path, keys: Keys = Keys()) -> RecordedSession:
             for rid in item.answers:
                 found.setdefault(rid, _ByRequest()).errors.append(item)
             continue
+        if isinstance(item, m.ProfileRequest):
+            found.setdefault(item.capture, _ByRequest()).requests.append(item)
+            continue
         entry = found.setdefault(item.request_id, _ByRequest())
         if isinstance(item, m.MotionPlan):
             entry.plans.append((item, joints))
@@ -153,23 +158,28 @@ def read_steps(path: str | Path, keys: Keys = Keys()) -> RecordedSession:
                 order.append(item.request_id)
         elif not isinstance(item, m.PointCloud) or item.label in CAPTURE_CLOUDS:
             getattr(entry, kinds[msg.key]).append(item)
-    captures = [_step(found[rid]) for rid in order]
+    captures = [_step(rid, found) for rid in order]
     return RecordedSession(Path(path), captures, reader.messages, reader.truncated,
                            reader.truncation_reason, scene)
 
 
-def _step(entry: _ByRequest) -> CaptureStep:
+def _step(rid: str, found: dict[str, _ByRequest]) -> CaptureStep:
+    entry = found[rid]
     # Clusters after the first were made again for a profile request's overrides.
     step = CaptureStep(entry.request, entry.frames, _first(entry.clouds),
                        _first(entry.clusters), errors=entry.errors)
-    for i, request in enumerate(entry.requests):
-        ps = ProfileStep(request, _at(entry.profiles, i))
+    asked: dict[str, int] = {}  # requests so far per answer id
+    for request in entry.requests:
+        i = asked.get(request.request_id, 0)
+        asked[request.request_id] = i + 1
+        answers = found.get(request.request_id, _ByRequest())
+        ps = ProfileStep(request, _at(answers.profiles, i))
         if ps.profiles is not None:
-            ps.targets = _at(entry.targets, i)
-        if ps.targets is not None and i < len(entry.plans):
-            ps.plan, ps.seed = entry.plans[i]
+            ps.targets = _at(answers.targets, i)
+        if ps.targets is not None and i < len(answers.plans):
+            ps.plan, ps.seed = answers.plans[i]
         step.profiles.append(ps)
-    step.unrequested = entry.profiles[len(entry.requests):]
+    step.unrequested = entry.profiles[asked.get(rid, 0):]
     return step
 
 

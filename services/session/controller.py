@@ -344,11 +344,13 @@ class InspectionSession:
     def _unsurveyed(self, exc: StepFailed, first: tuple[str, list[int], tuple[np.ndarray,
                                                                             np.ndarray]]
                     ) -> tuple[str, list[int]]:
-        """The survey's fused cloud could not be profiled, or its targets made: the first
-        capture `first` (its id, object clusters and object points) is profiled instead,
-        reported and in the summary, as when the survey finds nothing."""
+        """The profiler or the targets service refused the survey's fused cloud (no
+        profiles, no targets): the first capture `first` (its id, object clusters and
+        object points) is profiled instead, reported and in the summary, as when the
+        survey finds nothing."""
         rid, chosen, parts = first
-        why = f"profiling the survey's fused cloud failed ({exc.service}: {exc.reason})"
+        what = "targets" if exc.step == "targets" else "profiles"
+        why = f"the survey's fused cloud gave no {what} ({exc.service}: {exc.reason})"
         log.warning("[survey] %s; profiling the first capture", why)
         self._object_parts[-1] = parts
         self.report("survey", f"{why}; profiling the first capture", 0.38, survey_skipped=why)
@@ -841,7 +843,9 @@ class InspectionSession:
                 targets = self.profiles_and_targets(rid, mode, chosen, iteration,
                                                     capture_began)
             except StepFailed as exc:
-                if rid == first[0]:
+                # only a refusal: after a timeout the answer may still come, and reach
+                # the targets service's auto-mode path beside the first capture's
+                if rid == first[0] or not exc.answered:
                     raise
                 self.summary.update(counted)  # the fused cloud's profiles do not count
                 rid, chosen = self._unsurveyed(exc, first)

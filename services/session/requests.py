@@ -50,8 +50,11 @@ def _trim(items: dict) -> None:
 
 
 class StepFailed(RuntimeError):
-    def __init__(self, step: str, service: str, reason: str):
-        self.step, self.service, self.reason = step, service, reason
+    """A step that failed; `answered`: the service refused the request, naming why (not a
+    timeout or a lost service, after which its answer may still come)."""
+
+    def __init__(self, step: str, service: str, reason: str, answered: bool = False):
+        self.step, self.service, self.reason, self.answered = step, service, reason, answered
         super().__init__(f"{step}: {service}: {reason}")
 
 
@@ -237,7 +240,7 @@ class RequestClient:
                 log.info("[%s] %s is busy (%s); asking again", step, err.service, err.reason)
                 retry_at = now + BUSY_RETRY_S
             elif err is not None and err.refused != "duplicate":
-                raise StepFailed(step, err.service, err.reason)
+                raise StepFailed(step, err.service, err.reason, answered=True)
             if retry_at is not None and now >= retry_at:
                 retry_at = None
                 again()
