@@ -386,3 +386,31 @@ def test_target_comparison_names_the_parameters_that_differ():
         "z_offset=0.25", "z_offset=0.3")
     assert rows["target parameters"].status == c.DIFFERS
     assert rows["filter counts"].status == c.SAME
+
+
+def test_a_request_under_its_own_id_is_a_step_of_the_capture_it_names(tmp_path):
+    """A survey's views are asked about capture c1 under the id c1-views: the step reader
+    files that request under c1 and pairs it with the answers under c1-views (recorded
+    here before the request, as services' messages may be), and the capture's own
+    request with its own answers."""
+    from services.recorder.fixtures import session_messages
+
+    sent = session_messages(KEYS, "c1")
+    views = [(key, dataclasses.replace(msg, request_id="c1-views",
+                                       **({"mode": "multi-x"} if key == KEYS.profiles else {})))
+             for key, msg in sent if key in (KEYS.profiles, KEYS.targets)]
+    at = next(i for i, (key, _) in enumerate(sent) if key == KEYS.profile_request)
+    asked = (KEYS.profile_request, m.ProfileRequest(request_id="c1-views", capture_id="c1",
+                                                    mode="multi-x"))
+    rec = McapRecorder(tmp_path / "rec", KEYS)
+    for key, msg in [*sent[:at], *views, asked, *sent[at:]]:
+        rec.write(key, msg.encode())
+    rec.close()
+    (step,) = read_steps(rec.stats.files[0], KEYS).captures
+    assert step.request_id == "c1"
+    first, second = step.profiles
+    assert first.request.request_id == "c1-views" and first.profiles.request_id == "c1-views"
+    assert first.profiles.mode == "multi-x" and first.targets.request_id == "c1-views"
+    assert second.request.request_id == "c1" and second.profiles.request_id == "c1"
+    assert second.profiles.mode == "centre-x" and second.targets.request_id == "c1"
+    assert not step.unrequested
