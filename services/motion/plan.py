@@ -119,9 +119,8 @@ def drop_lone_reconfigurations(ik: IkResult, poses: np.ndarray,
     a wrist reconfiguration while the profile on its other side goes on without one: its
     neighbours in the profile (before and after it, or the two on its one side at an end)
     reach each other without one (`reconfigured`), and it lies farther from them. Such a
-    target (one
-    normal turned past what the branch reaches, at a sharp edge) would swing the arm
-    through a far configuration and back between neighbours. Returns how many."""
+    target (one normal turned past what the branch reaches, at a sharp edge) would swing
+    the arm through a far configuration and back between neighbours. Returns how many."""
     if profile_ids is None:
         return 0
     visited = np.flatnonzero(ik.reachable)
