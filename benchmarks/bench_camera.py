@@ -7,6 +7,11 @@ casts on one thread. Figures: median and p95 wall time per frame, fps from the m
 CPU time of the process per frame (all its threads) and the fps it allows (the
 machine is shared, so wall time includes waiting for the core);
 the exact (one ray per pixel) renderer for comparison, and the encode time of a frame.
+
+The headline frames are taken with the arm moving (joint 1 turning 3 mrad per frame, about
+5 deg/s at 30 fps), so each is cast anew. `still` is the same with the arm at rest, as
+during a capture or a shot: the renderer reuses the pose's cast and shading, and only the
+noise is drawn anew.
 """
 
 from __future__ import annotations
@@ -22,13 +27,18 @@ from common.scene import load_scene
 from services.camera.sim import SimulatedCamera
 
 
-def _time(camera: SimulatedCamera, q: np.ndarray, frames: int) -> dict[str, float]:
+MOVING_RAD_PER_FRAME = 0.003
+
+
+def _time(camera: SimulatedCamera, q: np.ndarray, frames: int,
+          moving: bool = True) -> dict[str, float]:
     camera.render(q)  # warm-up
     times, cpu, encode = [], [], []
+    step = np.array([MOVING_RAD_PER_FRAME if moving else 0.0, 0, 0, 0, 0, 0, 0])
     for i in range(frames):
         c0 = time.process_time()
         t0 = time.perf_counter()
-        frame = camera.render(q, seq=i, stamp=i / 30.0)
+        frame = camera.render(q + (i + 1) * step, seq=i, stamp=i / 30.0)
         t1 = time.perf_counter()
         cpu.append(time.process_time() - c0)
         frame.encode()
@@ -58,6 +68,7 @@ def run(quick: bool = False) -> dict:
         out[name]["triangles"] = sum(len(o.mesh.triangles) for o in scene.objects)
         out[name]["stages_ms"] = {k: round(getattr(camera.stats, k), 2)
                                   for k in ("cast_ms", "links_ms", "shade_ms", "noise_ms")}
+        out[name]["still"] = _time(camera, q, frames, moving=False)
         exact = SimulatedCamera(scene, config.camera, nthreads=1, adaptive=False)
         out[name]["exact"] = _time(exact, q, max(5, frames // 4))
     return out

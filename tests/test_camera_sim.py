@@ -291,6 +291,31 @@ def test_noise_is_seeded():
     assert np.array_equal(a.depth, b.depth) and not np.array_equal(a.depth, c.depth)
 
 
+def test_a_still_arm_reuses_its_render_and_draws_fresh_noise():
+    scene = load_scene("default")
+    q = np.array(Config().start_poses["down_med"].joints)
+    camera = _camera(scene, NoiseConfig(seed=3), occlude_robot=True)
+    first = camera.render(q, stamp=1.0)
+    assert not camera.stats.reused and camera.stats.cast_ms > 0
+    again = camera.render(q, stamp=1.0 + 1 / 30)
+    assert camera.stats.reused and camera.stats.cast_ms == 0
+    both = (first.depth > 0) & (again.depth > 0)
+    assert both.sum() > 100000 and (first.depth[both] != again.depth[both]).mean() > 0.3
+    again.color[:] = 0  # a reader's change to its frame does not reach the next
+    assert np.array_equal(camera.render(q, stamp=1.1).color, first.color)
+    moved = q + [0, 0, 0, 0, 0, 0, 1e-6]
+    camera.render(moved, stamp=1.2)
+    assert not camera.stats.reused
+    # without noise a reused frame is the frame a fresh camera renders from that pose
+    quiet = _camera(scene, occlude_robot=True)
+    quiet.render(q)
+    reused = quiet.render(q)
+    assert quiet.stats.reused
+    fresh = _camera(scene, occlude_robot=True).render(q)
+    assert np.array_equal(reused.depth, fresh.depth)
+    assert np.array_equal(reused.color, fresh.color)
+
+
 def test_pose_by_forward_kinematics_and_robot_occlusion():
     scene = load_scene("default")
     config = Config()

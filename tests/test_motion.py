@@ -15,7 +15,7 @@ from common.config import load_config
 from common.geometry import matrix_to_pose7, pose7_to_matrix
 from common.robot import tcp_camera
 from services.motion.cli import ik_main
-from services.motion.executor import SimulatedArm
+from services.motion.executor import SETTLE_TAIL_S, SimulatedArm
 from services.motion.fixtures import wave_sheet_path
 from services.motion.service import MotionService
 from services.motion.trajectory import Limits, move_trajectory
@@ -114,6 +114,25 @@ def test_joint_state_stream_is_100_hz_while_moving_and_reaches_the_start_pose(se
     assert seqs == sorted(seqs)
     assert wait_until(lambda: not states.messages()[-1].moving, 2.0)
     np.testing.assert_allclose(states.messages()[-1].position, goal, atol=1e-9)
+
+
+def test_the_simulated_arm_streams_at_the_moving_rate_while_it_comes_to_rest() -> None:
+    # a settle check needs the rest positions at the moving rate, not the idle one
+    config = load_config(env={})
+    limits = Limits.scaled(config.motion.velocity_scale, config.motion.acceleration_scale)
+    stamps: list[float] = []
+    q0 = np.array(config.start_poses[config.session.start_pose].joints)
+    arm = SimulatedArm(q0, publish=lambda _: stamps.append(time.monotonic()))
+    try:
+        assert arm.follow(move_trajectory(q0, q0 + 0.05, limits)).status == "completed"
+        done = time.monotonic()
+        time.sleep(SETTLE_TAIL_S + 0.6)
+        tail = [t for t in stamps if done < t <= done + SETTLE_TAIL_S - 0.05]
+        idle = [t for t in stamps if t > done + SETTLE_TAIL_S + 0.05]
+        assert len(tail) >= 0.7 * (SETTLE_TAIL_S - 0.05) * arm.rate_hz
+        assert len(idle) <= 0.55 * arm.idle_hz + 1
+    finally:
+        arm.close()
 
 
 def test_every_named_start_pose_is_reached() -> None:

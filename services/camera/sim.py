@@ -32,6 +32,7 @@ RIGID_LINKS = ("panda_link7", "panda_hand")  # fixed to the camera through the f
 ROBOT_COLOR = (0.92, 0.92, 0.92)
 AMBIENT = 0.25
 BACKGROUND = np.array([18, 18, 24], dtype=np.uint8)
+LEVELS = 256  # shading levels of the colour lookup, from cos of incidence 0 to 1
 PLANE_TOL_M = 2e-4  # adaptive casting: corner samples this close to one plane are a plane
 
 
@@ -55,6 +56,22 @@ class _Link:
 
 
 @dataclass
+class _CleanRender:
+    """What a pose renders to before the noise, for the next frame from the same pose."""
+
+    key: tuple[bytes, bytes | None]  # the camera pose's and the joints' bytes
+    t: np.ndarray  # (H*W,) hit distance along each unit-z ray: the depth, inf: none
+    cos: np.ndarray  # (H*W,) cos of incidence
+    albedo_idx: np.ndarray  # (H*W,) colour row: a scene object, no return or the robot
+    depth_m: np.ndarray  # (H, W) float32 within the depth range, 0: no return
+    cast_ms: float  # what casting the scene and the arm took
+    links_ms: float
+    links_cast: list[str]
+    adaptive_cast: int
+    colors: dict[bool, np.ndarray] = field(default_factory=dict)  # by strobe lit
+
+
+@dataclass
 class RenderStats:
     """Timings (ms) and counts of the last frame."""
 
@@ -63,6 +80,7 @@ class RenderStats:
     shade_ms: float = 0.0
     noise_ms: float = 0.0
     total_ms: float = 0.0
+    reused: bool = False  # the pose had not changed: the last frame's render, fresh noise
     adaptive_cast: int = 0  # in-between pixels cast individually (adaptive mode)
     links_cast: list[str] = field(default_factory=list)
     noise: NoiseReport = field(default_factory=NoiseReport)
@@ -121,12 +139,13 @@ class SimulatedCamera:
         self._background_id = len(colors)
         self._robot_id = len(colors) + 1
         albedo = np.array(colors + [(0, 0, 0), ROBOT_COLOR], dtype=np.float32)
-        light = AMBIENT + (1.0 - AMBIENT) * np.linspace(0.0, 1.0, 256, dtype=np.float32)
+        light = AMBIENT + (1.0 - AMBIENT) * np.linspace(0.0, 1.0, LEVELS, dtype=np.float32)
         shaded = albedo[:, None, :] * light[None, :, None]
-        self._lut = (shaded * 255.0).astype(np.uint8)
-        self._lut_lit = (np.minimum(shaded * 1.6 + 0.15, 1.0) * 255.0).astype(np.uint8)
-        self._lut[self._background_id] = BACKGROUND
-        self._lut_lit[self._background_id] = BACKGROUND
+        lut = (shaded * 255.0).astype(np.uint8)
+        lut_lit = (np.minimum(shaded * 1.6 + 0.15, 1.0) * 255.0).astype(np.uint8)
+        lut[self._background_id] = BACKGROUND
+        lut_lit[self._background_id] = BACKGROUND
+        self._lut, self._lut_lit = lut.reshape(-1, 3), lut_lit.reshape(-1, 3)
         # the view's half angles from its outermost rays (a distorted lens bends them)
         half_h = math.atan(float(np.abs(self._dirs[:, 0]).max()) + 0.5 / self.K[0, 0])
         half_v = math.atan(float(np.abs(self._dirs[:, 1]).max()) + 0.5 / self.K[1, 1])
@@ -142,6 +161,8 @@ class SimulatedCamera:
                                  [0, math.cos(half_v), -math.sin(half_v)],
                                  [0, -math.cos(half_v), -math.sin(half_v)]])
         self._model: PandaModel | None = None
+        # the last pose's render: a still arm sees the same scene, only the noise is new
+        self._clean: _CleanRender | None = None
         self._links: list[_Link] = []
         self._hand_t = None
         self._hand_cos = None
@@ -219,6 +240,39 @@ class SimulatedCamera:
         T = np.asarray(T_world_camera, dtype=float)
         if T.shape != (4, 4) or not np.isfinite(T).all():
             raise ValueError(f"T_world_camera: expected a finite 4x4 matrix, got {T.shape}")
+        key = (T.tobytes(), None if q is None else np.asarray(q, dtype=float).tobytes())
+        clean = self._clean
+        reused = clean is not None and clean.key == key
+        if clean is None or not reused:
+            clean = self._clean = self._render_clean(T, q, key)
+        t1 = time.perf_counter()
+        lit = self.noise.is_lit(stamp)
+        color = clean.colors.get(lit)
+        if color is None:
+            color = clean.colors[lit] = self._shade(clean, lit, T)
+        color = color.copy()  # the frame's own: its reader may change it
+        t2 = time.perf_counter()
+        noisy, report = self.noise.apply(clean.depth_m, clean.cos.reshape(self.height,
+                                                                           self.width), stamp)
+        depth = np.round(noisy * (1.0 / DEPTH_SCALE)).astype(np.uint16)
+        t3 = time.perf_counter()
+        cast = (0.0, 0.0) if reused else (clean.cast_ms, clean.links_ms)
+        self.stats = RenderStats(cast_ms=cast[0], links_ms=cast[1],
+                                 shade_ms=(t2 - t1) * 1e3, noise_ms=(t3 - t2) * 1e3,
+                                 total_ms=(t3 - t0) * 1e3, reused=reused,
+                                 adaptive_cast=0 if reused else clean.adaptive_cast,
+                                 links_cast=[] if reused else clean.links_cast, noise=report)
+        c = self.camera
+        return RgbdFrame(camera_id=c.camera_id, seq=seq, stamp=stamp, width=self.width,
+                         height=self.height, K=self.K, depth=depth, depth_scale=DEPTH_SCALE,
+                         color=color, T_world_camera=T,
+                         distortion_model=self.distortion_model, distortion=self.distortion)
+
+    def _render_clean(self, T: np.ndarray, q: np.ndarray | None,
+                      key: tuple[bytes, bytes | None]) -> _CleanRender:
+        """Cast the scene and the arm from pose `T`: depth, incidence and what each pixel
+        sees, before the noise."""
+        t0 = time.perf_counter()
         self._adaptive_cast = 0
         if self.adaptive:
             t, cos, gid = self._cast_adaptive(T)
@@ -235,24 +289,12 @@ class SimulatedCamera:
             albedo_idx[hand] = self._robot_id
             if q is not None:
                 links_cast = self._occlude_links(T, q, t, cos, albedo_idx)
-        t2 = time.perf_counter()
         c = self.camera
         hit = np.isfinite(t) & (t >= c.depth_min_m) & (t <= c.depth_max_m)
         depth_m = np.where(hit, t, 0.0).astype(np.float32).reshape(self.height, self.width)
-        color = self._shade(albedo_idx, cos, stamp)
-        self._print_textures(color, albedo_idx, t, cos, T)
-        t3 = time.perf_counter()
-        noisy, report = self.noise.apply(depth_m, cos.reshape(self.height, self.width), stamp)
-        depth = np.round(noisy * (1.0 / DEPTH_SCALE)).astype(np.uint16)
-        t4 = time.perf_counter()
-        self.stats = RenderStats(cast_ms=(t1 - t0) * 1e3, links_ms=(t2 - t1) * 1e3,
-                                 shade_ms=(t3 - t2) * 1e3, noise_ms=(t4 - t3) * 1e3,
-                                 total_ms=(t4 - t0) * 1e3, adaptive_cast=self._adaptive_cast,
-                                 links_cast=links_cast, noise=report)
-        return RgbdFrame(camera_id=c.camera_id, seq=seq, stamp=stamp, width=self.width,
-                         height=self.height, K=self.K, depth=depth, depth_scale=DEPTH_SCALE,
-                         color=color, T_world_camera=T,
-                         distortion_model=self.distortion_model, distortion=self.distortion)
+        return _CleanRender(key, t, cos, albedo_idx, depth_m, cast_ms=(t1 - t0) * 1e3,
+                            links_ms=(time.perf_counter() - t1) * 1e3, links_cast=links_cast,
+                            adaptive_cast=self._adaptive_cast)
 
     def _cast_exact(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """One ray per pixel: depth, cos of incidence and geometry id (flat arrays)."""
@@ -415,14 +457,19 @@ class SimulatedCamera:
             flat[pixels] = (np.clip(grey * light, 0.0, 1.0) * 255.0 + 0.5).astype(
                 np.uint8)[:, None]
 
-    def _shade(self, albedo_idx: np.ndarray, cos: np.ndarray, stamp: float) -> np.ndarray:
+    def _shade(self, clean: _CleanRender, lit: bool, T_world_camera: np.ndarray
+               ) -> np.ndarray:
         """Lambertian shading under a headlight: edges and slopes show as brightness steps;
-        a lit strobe brightens the region it lights."""
-        level = (np.clip(cos, 0.0, 1.0) * 255.0).astype(np.uint8)
-        rgb = self._lut[albedo_idx, level].reshape(self.height, self.width, 3)
-        if self.noise.is_lit(stamp):
-            lit = self.noise.lit_flat
-            rgb.reshape(-1, 3)[lit] = self._lut_lit[albedo_idx[lit], level[lit]]
+        a lit strobe brightens the region it lights; textured objects show their image."""
+        albedo_idx = clean.albedo_idx
+        # one flat lookup: indexing the [row, level] table with two arrays is twice as slow
+        row = albedo_idx.astype(np.intp) * LEVELS
+        row += (np.clip(clean.cos, 0.0, 1.0) * (LEVELS - 1)).astype(np.intp)
+        rgb = np.take(self._lut, row, axis=0).reshape(self.height, self.width, 3)
+        if lit:
+            pixels = self.noise.lit_flat
+            rgb.reshape(-1, 3)[pixels] = np.take(self._lut_lit, row[pixels], axis=0)
+        self._print_textures(rgb, albedo_idx, clean.t, clean.cos, T_world_camera)
         return rgb
 
 

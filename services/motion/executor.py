@@ -5,7 +5,9 @@ in `franky_arm.py`): report the joint state, follow a trajectory (blocking until
 stop, pause or resume it from another thread, and recover from an arm error only when
 told to. `SimulatedArm` plays trajectories in real time (times
 `sim_speed`) on one clock thread, which publishes the joint state at `joint_state_hz`
-while moving and at `idle_hz` while idle, so the camera always knows the arm's pose.
+while moving and for SETTLE_TAIL_S after, then at `idle_hz` while idle, so the camera
+always knows the arm's pose and a settle check sees the arm come to rest at the moving
+rate (a real arm's driver streams at its control rate throughout).
 Stop and pause do not freeze the arm on the spot: the arm brakes along its path, the
 playback rate falling to zero as fast as the joint acceleration limits allow
 (`playback_rate_step`); resume speeds it up again the same way.
@@ -27,6 +29,8 @@ from common.robot import ARM_JOINTS
 from services.motion.trajectory import Trajectory, playback_rate_step
 
 log = logging.getLogger(__name__)
+
+SETTLE_TAIL_S = 0.25  # the moving rate holds this long after a trajectory ends
 
 
 class ArmBusy(RuntimeError):
@@ -130,6 +134,7 @@ class SimulatedArm(ArmBackend):
         self._closed = threading.Event()
         self._play: _Playback | None = None
         self._paused = False
+        self._fast_until = 0.0  # time.monotonic() until which the moving rate holds
         self.seq = 0
         self.late_ticks = 0
         self._thread = threading.Thread(target=self._clock, name="sim-arm", daemon=True)
@@ -196,6 +201,7 @@ class SimulatedArm(ArmBackend):
         play = self._play
         self._play, self._paused = None, False
         self._dq = np.zeros(7)
+        self._fast_until = time.monotonic() + SETTLE_TAIL_S
         play.status = status
         play.done.set()
 
@@ -224,13 +230,14 @@ class SimulatedArm(ArmBackend):
                 msg = m.JointState(seq=self.seq, names=list(ARM_JOINTS), position=self._q.copy(),
                                    velocity=self._dq.copy(), moving=self._play is not None)
                 moving = self._play is not None
+                fast = moving or now < self._fast_until
             self.seq += 1
             if self._publish is not None:
                 try:
                     self._publish(msg)
                 except Exception:  # a lost sample must not stop the arm's clock
                     log.exception("joint state publish failed")
-            period = 1.0 / (self.rate_hz if moving else self.idle_hz)
+            period = 1.0 / (self.rate_hz if fast else self.idle_hz)
             next_tick += period
             delay = next_tick - time.monotonic()
             if delay < -period:  # far behind (machine busy): do not burst to catch up
