@@ -26,7 +26,6 @@ from common.config import Config
 from common.scene import load_scene
 from services.camera.sim import SimulatedCamera
 
-
 MOVING_RAD_PER_FRAME = 0.003
 
 

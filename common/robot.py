@@ -340,3 +340,17 @@ class PandaModel:
     def fk(self, q: np.ndarray, frame: str = CAMERA_FRAME) -> np.ndarray:
         self.set_q(q)
         return self.T_world(frame)
+
+
+def max_joint_jump_in_profile(q: np.ndarray, reachable: np.ndarray,
+                              profile_ids: np.ndarray) -> float:
+    """The largest single-joint change (rad) between neighbouring reachable targets of one
+    profile, in path order; 0 with no such pair. Between profiles the arm may turn as it
+    likes: a jump there is a transit, inside a profile it is a reconfiguration."""
+    visited = np.flatnonzero(np.asarray(reachable, dtype=bool))
+    if len(visited) < 2:
+        return 0.0
+    profile = np.asarray(profile_ids)[visited]
+    same = profile[1:] == profile[:-1]
+    steps = np.abs(np.diff(np.asarray(q, dtype=float)[visited], axis=0)).max(axis=1)
+    return float(steps[same].max()) if same.any() else 0.0

@@ -207,6 +207,18 @@ def test_a_target_reached_only_through_a_reconfiguration_inside_its_profile_is_l
     assert drop_lone_reconfigurations(ik, poses, profiles) == 0  # nothing lone is left
 
 
+def test_the_jump_in_a_profile_skips_unreachable_targets_and_transits_between_profiles():
+    from common.robot import max_joint_jump_in_profile
+
+    q = np.zeros((6, 7))
+    q[2, 3] = 9.0  # unreachable: never visited
+    q[3:, 0] = [0.3, 4.0, 4.2]  # profile 1 starts 3.7 rad away: a transit
+    reachable = np.array([True, True, False, True, True, True])
+    profiles = np.array([0, 0, 0, 0, 1, 1])
+    assert max_joint_jump_in_profile(q, reachable, profiles) == pytest.approx(0.3)
+    assert max_joint_jump_in_profile(q[:1], reachable[:1], profiles[:1]) == 0.0
+
+
 def test_a_reconfiguration_is_a_joint_change_beyond_what_the_camera_turn_needs():
     """Around a pipe, neighbours' optical axes differ by some 25 degrees and their joints
     by up to 0.8 rad on one branch: not a reconfiguration, so the branch choice does not

@@ -23,7 +23,7 @@ import numpy as np
 
 from common.config import Config
 from common.pipeline import PerceptionError, Timings
-from common.robot import CAMERA_FRAME
+from common.robot import CAMERA_FRAME, max_joint_jump_in_profile
 from common.scene import Scene, load_scene
 from services.camera.noise import NoiseModel
 from services.camera.sim import SimulatedCamera, noise_config
@@ -300,10 +300,8 @@ class Evaluator:
             sweep_cycle = cycle if planned.trajectory is None else swept_cycle_s(
                 planned.trajectory, targets.profile_ids, self._sweep)
             visited = np.flatnonzero(planned.ik.reachable)
-            same = targets.profile_ids[visited][1:] == targets.profile_ids[visited][:-1]
-            steps = np.abs(np.diff(planned.ik.q[visited], axis=0)).max(axis=1) \
-                if len(visited) > 1 else np.zeros(0)
-            jump_in_profile = float(steps[same].max()) if same.any() else 0.0
+            jump_in_profile = max_joint_jump_in_profile(planned.ik.q, planned.ik.reachable,
+                                                        targets.profile_ids)
             # what the camera really looks at: FK of the solved joints, roll included
             reached = np.array([self.solver.model.fk(planned.ik.q[i], CAMERA_FRAME)
                                 for i in visited]).reshape(-1, 4, 4)

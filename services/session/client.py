@@ -190,6 +190,7 @@ def print_summary(summary: dict[str, Any], echo: Callable[[str], None] = print) 
             ("tracking_error_rms_rad", "tracking error RMS (rad)"),
             ("path_length_m", "path length (m)"),
             ("cycle_time_s", "cycle time (s)"), ("max_joint_jump_rad", "largest joint jump (rad)"),
+            ("max_joint_jump_in_profile_rad", "in-profile jump (rad)"),
             ("saved_path", "saved path"), ("inspection_folder", "inspection folder")]
     echo("\nsummary")
     for key, label in rows:

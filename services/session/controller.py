@@ -29,6 +29,7 @@ from common import messages as m
 from common.bus import Bus, BusError, NoReply, Refused
 from common.config import Config
 from common.geometry import pose7_to_matrix
+from common.robot import max_joint_jump_in_profile
 from services.session.requests import BUSY_RETRY_S, Inbox, RequestClient, StepFailed
 from services.session.shots import ShotError
 
@@ -430,18 +431,21 @@ class InspectionSession:
         self._timed("ik", t0)
         reachable = int(plan.reachable.sum())
         unreachable = [{"target": i, "reason": r} for i, r in enumerate(plan.reasons) if r]
+        in_profile = max_joint_jump_in_profile(plan.q, plan.reachable, targets.profile_ids)
         if record:
             self.summary.update(
                 reachable=self.summary.get("reachable", 0) + reachable,
                 unreachable=self.summary.get("unreachable", 0) + len(unreachable),
                 cycle_time_s=round(plan.cycle_time_s, 2),
-                max_joint_jump_rad=round(plan.max_joint_jump_rad, 3))
+                max_joint_jump_rad=round(plan.max_joint_jump_rad, 3),
+                max_joint_jump_in_profile_rad=round(in_profile, 3))
             why = self.summary.setdefault("unreachable_reasons", {})
             for item in unreachable:
                 kind = unreachable_kind(item["reason"])
                 why[kind] = why.get(kind, 0) + 1
         self.report("ik", f"{reachable}/{len(plan.q)} reachable, cycle {plan.cycle_time_s:.1f} s,"
-                    f" largest joint jump {plan.max_joint_jump_rad:.2f} rad", 0.7,
+                    f" largest joint jump {plan.max_joint_jump_rad:.2f} rad "
+                    f"({in_profile:.2f} inside a profile)", 0.7,
                     reachable=reachable, unreachable=unreachable[:50])
         return plan
 
