@@ -145,16 +145,19 @@ class Subscription:
     between senders), or `handler((key, payload, SampleInfo))` when `raw`. A payload larger
     than its key's limit is refused before decoding: `refuse(request_id, why, reason)`
     (default: an error report) answers it. `accept(received)` False skips a sample
-    unread (by the sender and request id its attachment names)."""
+    unread (by the sender and request id its attachment names), and so does a key within
+    `exclude` (a key expression)."""
 
     def __init__(self, bus: Bus, key: str, cls: type[m.Message] | None,
                  handler: Callable[..., None], stream: bool, queue_size: int,
                  raw: bool = False, admit: bool = False,
                  refuse: Callable[[str, str, str], None] | None = None,
-                 accept: Callable[[adm.Received], bool] | None = None):
+                 accept: Callable[[adm.Received], bool] | None = None,
+                 exclude: str | None = None):
         self.key = key
         self._bus, self._cls, self._handler, self._raw = bus, cls, handler, raw
         self._admit, self._accept = admit, accept
+        self._exclude = zenoh.KeyExpr(exclude) if exclude is not None else None
         self._refuse = refuse or (lambda rid, why, reason: bus.report_error(
             key, reason, rid, refused=why))
         self._worker = _Worker(f"sub:{key}", self._process,
@@ -166,6 +169,8 @@ class Subscription:
         return self._worker.stats
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
+        if self._exclude is not None and self._exclude.intersects(sample.key_expr):
+            return
         key = str(sample.key_expr)
         received = adm.Received.of(sample.attachment)
         if self._accept is not None and not self._accept(received):
@@ -332,11 +337,13 @@ class Bus:
 
     def subscribe_raw(self, key: str, handler: Callable[[tuple[str, bytes, Any]], None],
                       stream: bool = False, queue_size: int = 64,
-                      accept: Callable[[adm.Received], bool] | None = None) -> Subscription:
+                      accept: Callable[[adm.Received], bool] | None = None,
+                      exclude: str | None = None) -> Subscription:
         """`handler((key, payload, SampleInfo))` for services that store bytes (the recorder);
-        a sample `accept` turns down is not even copied out of Zenoh."""
+        a sample `accept` turns down, or on a key within the key expression `exclude`, is
+        not even copied out of Zenoh."""
         sub = Subscription(self, key, None, handler, stream, queue_size, raw=True,
-                           accept=accept)
+                           accept=accept, exclude=exclude)
         self._closables.append(sub)
         return sub
 

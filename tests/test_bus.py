@@ -163,3 +163,31 @@ def test_slow_stream_subscriber_drops_oldest_and_counts(make_bus):
     # at most one was already in the handler when the burst came; the queue kept the newest
     assert wait_until(lambda: got[-2:] == [18, 19], 5), got
     assert len(got) in (2, 3) and sub.stats.dropped == 20 - len(got)
+
+
+def test_a_raw_subscription_never_copies_a_key_it_excludes(make_bus):
+    # the recorder's reliable, never-dropping queue of "**" without the camera's frames,
+    # which pile up there at 1.2 MB each whenever its writer falls behind
+    sender, recorder = make_bus("camera"), make_bus("recorder")
+    release = threading.Event()
+    keys: list[str] = []
+
+    def blocked(item: tuple) -> None:
+        release.wait(5)
+        keys.append(item[0])
+
+    frames = recorder.keys.camera_frame("*")
+    sub = recorder.subscribe_raw(f"{recorder.keys.prefix}/**", blocked, exclude=frames)
+    frame_pub = sender.publisher(sender.keys.camera_frame("d435"), m.RgbdFrame)
+    state_pub = sender.publisher(sender.keys.joint_state, m.JointState)
+    assert wait_until(lambda: frame_pub.has_subscribers and state_pub.has_subscribers, 5)
+    for seq in range(5):
+        frame_pub.put(frame(seq))
+        state_pub.put(m.JointState(seq=seq, names=["j"], position=np.zeros(1),
+                                   velocity=np.zeros(1)))
+    assert wait_until(lambda: sub.stats.received == 5, 5)
+    time.sleep(0.3)
+    assert sub.stats.received == 5  # the five frames never entered the queue
+    release.set()
+    assert wait_until(lambda: len(keys) == 5, 5)
+    assert set(keys) == {sender.keys.joint_state}

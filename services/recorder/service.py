@@ -58,8 +58,11 @@ class RecorderService:
 
     def start(self) -> None:
         for pattern in self.patterns:
-            # Reliable and never dropping: commands and results must all be on file.
-            self._subs.append(self.bus.subscribe_raw(str(pattern), self._on_reliable))
+            # Reliable and never dropping: commands and results must all be on file. The
+            # frames have their own bounded queue: copied into this one too, they piled
+            # up unbounded (1.2 MB each at 30 fps) whenever the writer fell behind.
+            self._subs.append(self.bus.subscribe_raw(str(pattern), self._record,
+                                                     exclude=str(self._frames)))
         if any(p.intersects(self._frames) for p in self.patterns):
             self._subs.append(self.bus.subscribe_raw(str(self._frames), self._on_frame,
                                                      stream=True, queue_size=FRAME_QUEUE))
@@ -87,11 +90,6 @@ class RecorderService:
     @property
     def frames_dropped(self) -> int:
         return sum(s.stats.dropped for s in self._subs)
-
-    def _on_reliable(self, item: tuple[str, bytes, Any]) -> None:
-        if self._frames.intersects(item[0]):
-            return  # the frame stream has its own bounded queue
-        self._record(item)
 
     def _on_frame(self, item: tuple[str, bytes, Any]) -> None:
         if any(p.intersects(item[0]) for p in self.patterns):
