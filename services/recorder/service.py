@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import ctypes
 import logging
 import threading
 import time
@@ -21,6 +22,22 @@ log = logging.getLogger(__name__)
 FRAME_QUEUE = 30
 # While the file cannot be written, try a new one at most this often.
 RETRY_S = 2.0
+# Buffers from this size up are mapped apart from the heap, and unmapped when freed.
+MMAP_THRESHOLD_BYTES = 128 * 1024
+M_MMAP_THRESHOLD = -3  # glibc's mallopt parameter
+
+
+def give_back_freed_buffers() -> bool:
+    """Keep freed frames from holding memory. glibc maps a large buffer apart from its
+    heap and unmaps it when freed, but after the first such free it raises the size
+    from which it does so (up to 32 MB): from then on the recorder's 1.2 MB frames and
+    chunks came from the heap, which keeps what a burst of them took (a flood of
+    requests grew the recorder by 100 MB for good). A fixed threshold keeps them mapped;
+    False where the C library is not glibc."""
+    try:
+        return bool(ctypes.CDLL("libc.so.6").mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES))
+    except (OSError, AttributeError):
+        return False
 
 
 def sample_time_ns(sample: Any) -> int | None:
@@ -177,6 +194,8 @@ class RecorderService:
 
 
 def _factory(bus: Bus, config: Config, args: argparse.Namespace) -> RecorderService:
+    if not give_back_freed_buffers():
+        log.info("not glibc: the C library's own malloc settings hold")
     return RecorderService(bus, config)
 
 
