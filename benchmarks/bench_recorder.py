@@ -2,7 +2,7 @@
 and stepped up to find the highest rate it sustains without a drop.
 
 A router process and the real recorder service (a subprocess, so its CPU time is its own),
-both started as `surfpath up` starts them, default configuration (zstd, 1 MiB chunks), on
+both started as `surfpath up` starts them, default configuration (lz4, 1 MiB chunks), on
 a private loopback port; the bench publishes frames as the camera does (its frame
 publisher: best effort, dropping under congestion). A frame is dropped when it was sent
 but is not in the MCAP files afterwards, wherever it was lost (the publisher's

@@ -236,7 +236,8 @@ class MotionConfig:
 @dataclass
 class RecorderConfig:
     directory: str = param("recordings")
-    compression: str = param("zstd", choices=("zstd", "lz4", "none"))
+    # lz4: a quarter of a core for the 30 fps frames where zstd took half, files 1.6x larger
+    compression: str = param("lz4", choices=("zstd", "lz4", "none"))
     chunk_size: int = param(1 << 20, lo=1024)
     flush_interval_s: float = param(0.5, lo=0.05, hi=1.0)
     rotate_mb: float = param(2048.0, lo=1.0)

@@ -301,19 +301,34 @@ def test_a_still_arm_reuses_its_render_and_draws_fresh_noise():
     assert camera.stats.reused and camera.stats.cast_ms == 0
     both = (first.depth > 0) & (again.depth > 0)
     assert both.sum() > 100000 and (first.depth[both] != again.depth[both]).mean() > 0.3
+    assert not np.shares_memory(first.color, again.color)
+    expected = again.color.copy()
     again.color[:] = 0  # a reader's change to its frame does not reach the next
-    assert np.array_equal(camera.render(q, stamp=1.1).color, first.color)
+    assert np.array_equal(camera.render(q, stamp=1.1).color, expected)
     moved = q + [0, 0, 0, 0, 0, 0, 1e-6]
     camera.render(moved, stamp=1.2)
     assert not camera.stats.reused
-    # without noise a reused frame is the frame a fresh camera renders from that pose
-    quiet = _camera(scene, occlude_robot=True)
-    quiet.render(q)
-    reused = quiet.render(q)
-    assert quiet.stats.reused
-    fresh = _camera(scene, occlude_robot=True).render(q)
-    assert np.array_equal(reused.depth, fresh.depth)
-    assert np.array_equal(reused.color, fresh.color)
+    camera.noise = camera.noise  # a new noise model is rendered anew
+    camera.render(moved, stamp=1.3)
+    assert not camera.stats.reused
+
+
+def test_a_reused_render_gives_the_frames_a_fresh_render_gives_with_the_same_noise():
+    # strobe lit and dark, noise on: camera b renders every frame anew
+    noise = NoiseConfig(seed=5, strobe=True)
+    scene = load_scene("default")
+    q = np.array(Config().start_poses["down_med"].joints)
+    a, b = _camera(scene, noise, occlude_robot=True), _camera(scene, noise, occlude_robot=True)
+    lit = [a.noise.is_lit(stamp) for stamp in (0.0, 0.05, 0.2, 0.25)]
+    assert True in lit and False in lit
+    for k, stamp in enumerate((0.0, 0.05, 0.2, 0.25)):
+        kept = a.render(q, seq=k, stamp=stamp)
+        assert a.stats.reused == (k > 0)
+        b._clean = None
+        fresh = b.render(q, seq=k, stamp=stamp)
+        assert not b.stats.reused
+        assert np.array_equal(kept.depth, fresh.depth) and np.array_equal(kept.color,
+                                                                           fresh.color)
 
 
 def test_pose_by_forward_kinematics_and_robot_occlusion():

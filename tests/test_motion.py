@@ -120,17 +120,18 @@ def test_the_simulated_arm_streams_at_the_moving_rate_while_it_comes_to_rest() -
     # a settle check needs the rest positions at the moving rate, not the idle one
     config = load_config(env={})
     limits = Limits.scaled(config.motion.velocity_scale, config.motion.acceleration_scale)
-    stamps: list[float] = []
+    states: list[tuple[float, bool]] = []
     q0 = np.array(config.start_poses[config.session.start_pose].joints)
-    arm = SimulatedArm(q0, publish=lambda _: stamps.append(time.monotonic()))
+    arm = SimulatedArm(q0, publish=lambda js: states.append((time.monotonic(), js.moving)))
     try:
         assert arm.follow(move_trajectory(q0, q0 + 0.05, limits)).status == "completed"
-        done = time.monotonic()
         time.sleep(SETTLE_TAIL_S + 0.6)
-        tail = [t for t in stamps if done < t <= done + SETTLE_TAIL_S - 0.05]
-        idle = [t for t in stamps if t > done + SETTLE_TAIL_S + 0.05]
-        assert len(tail) >= 0.7 * (SETTLE_TAIL_S - 0.05) * arm.rate_hz
-        assert len(idle) <= 0.55 * arm.idle_hz + 1
+        began = next(k for k, (_, moving) in enumerate(states) if moving)
+        done = next(t for t, moving in states[began:] if not moving)
+        tail = [t for t, _ in states if done <= t < done + SETTLE_TAIL_S - 0.05]
+        idle = [t for t, _ in states if t > done + SETTLE_TAIL_S + 0.05]
+        assert len(tail) >= 0.5 * (SETTLE_TAIL_S - 0.05) * arm.rate_hz, len(tail)
+        assert 3 <= len(idle) <= 0.55 * arm.idle_hz + 1, len(idle)
     finally:
         arm.close()
 

@@ -104,6 +104,8 @@ class SimulatedCamera:
         self.K, self.width, self.height = intrinsics(camera)
         self.nthreads = nthreads
         self.occlude_robot = occlude_robot
+        # the last pose's render: a still arm sees the same scene, only the noise is new
+        self._clean: _CleanRender | None = None
         self.noise = NoiseModel(noise_config(camera, scene.noise), self.width, self.height,
                                 float(self.K[0, 0]))
         self.stats = RenderStats()
@@ -161,8 +163,6 @@ class SimulatedCamera:
                                  [0, math.cos(half_v), -math.sin(half_v)],
                                  [0, -math.cos(half_v), -math.sin(half_v)]])
         self._model: PandaModel | None = None
-        # the last pose's render: a still arm sees the same scene, only the noise is new
-        self._clean: _CleanRender | None = None
         self._links: list[_Link] = []
         self._hand_t = None
         self._hand_cos = None
@@ -201,6 +201,17 @@ class SimulatedCamera:
         self._hand_t = t
         self._hand_pixels = np.flatnonzero(np.isfinite(t))
         self._hand_cos = np.abs(np.einsum("ij,ij->i", n, self._dirs)) / self._dir_norm
+
+    @property
+    def noise(self) -> NoiseModel:
+        return self._noise
+
+    @noise.setter
+    def noise(self, model: NoiseModel) -> None:
+        """Another noise model (the evaluation's seeds) also lights another strobe region,
+        which the kept render's colours were shaded with: it is rendered anew."""
+        self._noise = model
+        self._clean = None
 
     def panda(self) -> PandaModel:
         if self._model is None:

@@ -5,9 +5,9 @@ in `franky_arm.py`): report the joint state, follow a trajectory (blocking until
 stop, pause or resume it from another thread, and recover from an arm error only when
 told to. `SimulatedArm` plays trajectories in real time (times
 `sim_speed`) on one clock thread, which publishes the joint state at `joint_state_hz`
-while moving and for SETTLE_TAIL_S after, then at `idle_hz` while idle, so the camera
-always knows the arm's pose and a settle check sees the arm come to rest at the moving
-rate (a real arm's driver streams at its control rate throughout).
+while moving and for SETTLE_TAIL_S after, then at `idle_hz` while idle (as `FrankyArm`
+does), so the camera always knows the arm's pose and a shot's settle check sees the arm
+come to rest at the moving rate instead of waiting for the idle rate's next state.
 Stop and pause do not freeze the arm on the spot: the arm brakes along its path, the
 playback rate falling to zero as fast as the joint acceleration limits allow
 (`playback_rate_step`); resume speeds it up again the same way.

@@ -23,9 +23,10 @@ reflex or control error ends the trajectory with libfranka's message and the tar
 happened at; the arm then refuses to move until `recover`, which only an explicit
 command calls.
 
-A clock thread reads the robot's state at `rate_hz` while moving (`idle_hz` at rest) and
-publishes it, as the simulated arm does; while moving it also samples the tracking error,
-the largest joint's |q_d - q| (libfranka's commanded against measured position).
+A clock thread reads the robot's state at `rate_hz` while moving and for SETTLE_TAIL_S
+after (`idle_hz` at rest) and publishes it, as the simulated arm does; while moving it
+also samples the tracking error, the largest joint's |q_d - q| (libfranka's commanded
+against measured position).
 """
 
 from __future__ import annotations
@@ -45,7 +46,14 @@ import numpy as np
 
 from common import messages as m
 from common.robot import ARM_JOINTS
-from services.motion.executor import ArmBackend, ArmBusy, ArmError, ArmState, FollowOutcome
+from services.motion.executor import (
+    SETTLE_TAIL_S,
+    ArmBackend,
+    ArmBusy,
+    ArmError,
+    ArmState,
+    FollowOutcome,
+)
 from services.motion.trajectory import Trajectory
 
 log = logging.getLogger(__name__)
@@ -315,6 +323,7 @@ class FrankyArm(ArmBackend):
     # -- the clock -----------------------------------------------------------------------
     def _clock(self) -> None:
         next_tick = time.monotonic()
+        was_moving, fast_until = False, 0.0
         lost = False
         while not self._closed.is_set():
             try:
@@ -340,7 +349,11 @@ class FrankyArm(ArmBackend):
                     self._publish(msg)
                 except Exception:  # a lost sample must not stop the clock
                     log.exception("joint state publish failed")
-            period = 1.0 / (self.rate_hz if moving else self.idle_hz)
+            if was_moving and not moving:  # a settle check sees it come to rest
+                fast_until = time.monotonic() + SETTLE_TAIL_S
+            was_moving = moving
+            fast = moving or time.monotonic() < fast_until
+            period = 1.0 / (self.rate_hz if fast else self.idle_hz)
             next_tick = max(next_tick + period, time.monotonic())
             if self._wake.wait(next_tick - time.monotonic()) and not moving:
                 next_tick = time.monotonic()

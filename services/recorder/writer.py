@@ -109,7 +109,7 @@ class RecorderStats:
 class McapRecorder:
     """Writes bus messages to rotating MCAP files in `directory`; thread safe."""
 
-    def __init__(self, directory: str | Path, keys: Keys, *, compression: str = "zstd",
+    def __init__(self, directory: str | Path, keys: Keys, *, compression: str = "lz4",
                  chunk_size: int = 1 << 20, flush_interval_s: float = 0.5,
                  rotate_mb: float = 2048.0, rotate_s: float = 0.0,
                  clock_ns: Callable[[], int] = time.time_ns):
