@@ -245,6 +245,27 @@ def test_a_sweep_shoots_every_target_on_its_way_and_beats_stopping_at_each(cell,
     assert swept_s < stopped_s, (swept_s, stopped_s)
 
 
+def test_a_sweep_the_motion_service_refuses_is_taken_as_stops(cell):
+    """A sweep whose spline would collide (here the collision check's answer is given) is
+    refused before the arm moves; the session reports it and takes its targets as stops,
+    a shot at each, instead of failing the inspection."""
+    config, motion, session, got = cell(True, "shots.execution=sweep",
+                                        "inspection.range_window_m=0.5",
+                                        "inspection.max_incidence_deg=60")
+    motion.sweep_reason = lambda trajectory: "self-collision: panda_link2 touches panda_link6"
+    targets = targets_along_y(config, 5, 0.25)
+    plan = motion.plan(targets).message
+    result = session.execute("shots-refused-sweep", plan, interactive=False, targets=targets)
+    assert result.status == "completed" and result.executed_targets == 5
+    summary = session.summary
+    assert summary["shots_taken"] == 5 and summary["shots_missed"] == 0
+    assert summary["sweeps_refused"] == 1
+    assert wait_until(lambda: any("the sweep of targets 0..3 was refused" in e.reason
+                                  and "panda_link6" in e.reason for e in got["errors"]), 5)
+    assert wait_until(lambda: len(got["shots"]) == 5, 10)
+    np.testing.assert_allclose(motion.arm.state().q, plan.q[-1], atol=1e-9)
+
+
 def test_a_sweep_command_is_refused_unless_the_services_sweep(cell):
     config, motion, session, got = cell(False)
     plan = motion.plan(targets_along_y(config, 3, 0.25)).message

@@ -180,6 +180,7 @@ def print_summary(summary: dict[str, Any], echo: Callable[[str], None] = print) 
             ("targets", "targets"), ("reachable", "reachable"), ("unreachable", "unreachable"),
             ("executed_targets", "executed"),
             ("shots_taken", "shots taken"), ("shots_missed", "shots missed"),
+            ("sweeps_refused", "sweeps taken as stops"),
             ("time_per_shot_ms", "time per shot (ms)"),
             ("inspected_share_before_gaps", "inspected before the gaps"),
             ("gap_targets", "gap targets"), ("gap_targets_reachable", "gap targets reachable"),

@@ -513,15 +513,23 @@ class InspectionSession:
         runs = (np.split(reach, np.flatnonzero(np.diff(targets.profile_ids[reach]) != 0) + 1)
                 if sweep else [reach[n:n + 1] for n in range(len(reach))])
 
-        def move(i: int, sweep_from: int = -1) -> None:
+        def move(i: int, sweep_from: int = -1) -> bool:
+            """False: a sweep the motion service refused before the arm moved."""
             nonlocal worst, squares, moved_s
             result = self._move_to_target(rid, plan, i, timeout, "execute", sweep_from)
             worst = max(worst, result.tracking_error_max_rad)
             squares += result.tracking_error_rms_rad ** 2 * result.duration_s
             moved_s += result.duration_s
+            if sweep_from >= 0 and result.status == "failed" and result.duration_s == 0.0:
+                self.bus.report_error(self.bus.keys.shot, f"the sweep of targets "
+                                      f"{offset + sweep_from}..{offset + i} was refused "
+                                      f"({result.reason}); each is taken as a stop instead",
+                                      rid)
+                return False
             if result.status != "completed":
                 raise StepFailed("execute", "motion", f"execution {result.status} at "
                                  f"target {offset + i}: {result.reason}")
+            return True
 
         try:
             for run in runs:
@@ -529,11 +537,19 @@ class InspectionSession:
                 if len(run) == 1:
                     executed += 1
                     self._shoot(targets, int(run[0]), offset)
-                else:
-                    with self._recording_sweep() as (history, frames):
-                        move(int(run[-1]), int(run[0]))
+                    continue
+                with self._recording_sweep() as (history, frames):
+                    swept = move(int(run[-1]), int(run[0]))
+                if swept:
                     executed += len(run)
                     self._shoot_sweep(targets, plan, run, offset, history, frames)
+                else:  # the arm rests at the run's first target: stops through it
+                    self.summary["sweeps_refused"] = self.summary.get("sweeps_refused", 0) + 1
+                    for n, i in enumerate(run):
+                        if n:
+                            move(int(i))
+                        executed += 1
+                        self._shoot(targets, int(i), offset)
                 if time.monotonic() >= next_report:
                     next_report = time.monotonic() + 5.0
                     self.report("execute", f"target {executed}/{len(reach)}, shots taken "
