@@ -179,6 +179,8 @@ class Admission:
         self.default_deadline_s = bus.config.session.step_timeout_s
         self.counts: collections.Counter[str] = collections.Counter()
         self.served = 0
+        # the sender of the request being served: its handler runs on this one thread
+        self.serving: Received | None = None
         self._waiting = FairQueue()
         self._ids: set[str] = set()  # waiting or in hand
         self._cond = threading.Condition()
@@ -322,10 +324,14 @@ class Admission:
                     self._ids.discard(item.identity)
 
     def _run(self, item: _Waiting) -> None:
-        if item.query is not None:
-            self._endpoint.answer(item.query, item.request)
-        else:
-            self._bus._call(self._handler, self.key, item.request)
+        self.serving = item.received
+        try:
+            if item.query is not None:
+                self._endpoint.answer(item.query, item.request)
+            else:
+                self._bus._call(self._handler, self.key, item.request)
+        finally:
+            self.serving = None
         with self._cond:
             self.served += 1
 

@@ -495,3 +495,21 @@ def test_targets_and_moves_share_one_clearance_floor() -> None:
             assert "cube0" in on_move
         else:  # a valid target is a valid start: the arm can leave it
             assert at_target == "" and on_move == "", (at_target, on_move)
+
+
+def test_a_client_asking_for_plans_in_a_loop_drops_its_own_not_another_clients(
+        service, make_bus) -> None:
+    from services.motion.service import PLANS_KEPT
+
+    svc, client, cmd, inbox, states = service("motion.sim_speed=20.0")
+    mine = make_targets(wave_sheet_path(12)[:3])
+    [plan] = client.query(client.keys.ik_query, mine, m.MotionPlan, timeout=20.0)
+    looping = make_bus("looping-client", svc.config)
+    time.sleep(0.5)  # the new session's queries find the motion service
+    for _ in range(PLANS_KEPT + 5):
+        looping.query(looping.keys.ik_query, make_targets(wave_sheet_path(12)[:1]),
+                      m.MotionPlan, timeout=20.0)
+    rid = command(cmd, command="execute", plan_request_id=plan.request_id)
+    result = result_of(inbox, rid)
+    assert result.status == "completed", result.reason
+    assert result.executed_targets == 3

@@ -61,7 +61,9 @@ class MotionService:
         self._plan_pub = bus.publisher(self.keys.motion_plan, m.MotionPlan)
         start = np.array(config.start_poses[config.session.start_pose].joints)
         self.arm = arm or self._connect_arm(start)
-        self._plans: collections.OrderedDict[str, Planned] = collections.OrderedDict()
+        # request id -> (plan, the sender that asked for it), oldest first
+        self._plans: collections.OrderedDict[str, tuple[Planned, str]] = \
+            collections.OrderedDict()
         self._plans_lock = threading.Lock()
         # A motion command sent again (its sender lost the answer) is never run twice.
         self._commands = RequestLog("motion", bus.publisher(
@@ -104,7 +106,7 @@ class MotionService:
         self.arm.close()
 
     # -- IK query ------------------------------------------------------------------------
-    def plan(self, targets: m.InspectionTargets) -> Planned:
+    def plan(self, targets: m.InspectionTargets, sender: str = "") -> Planned:
         motion = self.config.motion
         with self._model_lock:
             planned = plan_path(self.solver, targets.request_id, targets.camera_poses,
@@ -120,10 +122,15 @@ class MotionService:
                  "IK %.1f ms", msg.request_id, int(msg.reachable.sum()), len(msg.reachable),
                  msg.cycle_time_s, msg.max_joint_jump_rad, msg.timings_ms.get("ik", 0.0))
         with self._plans_lock:
-            self._plans[msg.request_id] = planned
+            self._plans[msg.request_id] = (planned, sender)
             self._plans.move_to_end(msg.request_id)
-            while len(self._plans) > PLANS_KEPT:
-                self._plans.popitem(last=False)
+            if len(self._plans) > PLANS_KEPT:
+                # the oldest plan of the sender holding the most goes: a client asking for
+                # plans in a loop drops its own, not a session's that it still executes
+                held = collections.Counter(who for _, who in self._plans.values())
+                most = max(held, key=lambda who: held[who])
+                del self._plans[next(rid for rid, (_, who) in self._plans.items()
+                                     if who == most)]
         return planned
 
     def sweep(self, waypoints: np.ndarray, ids: np.ndarray) -> SweepTrajectory:
@@ -148,7 +155,8 @@ class MotionService:
         return ""
 
     def _on_ik_query(self, targets: m.InspectionTargets) -> Iterator[m.MotionPlan]:
-        planned = self.plan(targets)
+        serving = self.ik_admission.serving
+        planned = self.plan(targets, serving.sender if serving is not None else "")
         self._plan_pub.put(planned.message)
         yield planned.message
 
@@ -203,7 +211,8 @@ class MotionService:
 
     def _prepare_execute(self, cmd: m.MotionCommand):
         with self._plans_lock:
-            planned = self._plans.get(cmd.plan_request_id)
+            kept = self._plans.get(cmd.plan_request_id)
+        planned = kept[0] if kept is not None else None
         if planned is None:
             self._result(cmd, "failed", f"no plan for request {cmd.plan_request_id!r} "
                          "(query motion/ik with the targets first)")
