@@ -197,8 +197,9 @@ class NoiseModel:
         return c.enabled and c.strobe and strobe_lit(stamp, c.strobe_hz, c.strobe_duty)
 
     def apply(self, depth_m: np.ndarray, cos_incidence: np.ndarray | None,
-              stamp: float) -> tuple[np.ndarray, NoiseReport]:
-        """Noisy depth (metres, float32, 0 = no return) from the clean render."""
+              stamp: float, sigma: np.ndarray | None = None) -> tuple[np.ndarray, NoiseReport]:
+        """Noisy depth (metres, float32, 0 = no return) from the clean render; `sigma`:
+        `self.sigma(depth_m, cos_incidence)` computed already (a still camera's)."""
         c = self.config
         report = NoiseReport()
         depth = depth_m.astype(np.float32, copy=True)
@@ -246,7 +247,7 @@ class NoiseModel:
                                                   & ~flat_drop[speckle]))
             flat_drop[speckle] = True
         if c.depth_noise:
-            sigma = self.sigma(depth, cos_incidence)
+            sigma = self.sigma(depth, cos_incidence) if sigma is None else sigma.copy()
             if gain is not None:
                 sigma *= gain
             sigma *= self.gaussian(depth.shape)

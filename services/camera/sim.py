@@ -69,6 +69,7 @@ class _CleanRender:
     links_cast: list[str]
     adaptive_cast: int
     colors: dict[bool, np.ndarray] = field(default_factory=dict)  # by strobe lit
+    sigma: np.ndarray | None = None  # (H, W) the depth noise's sigma before the strobe
 
 
 @dataclass
@@ -263,8 +264,11 @@ class SimulatedCamera:
             color = clean.colors[lit] = self._shade(clean, lit, T)
         color = color.copy()  # the frame's own: its reader may change it
         t2 = time.perf_counter()
-        noisy, report = self.noise.apply(clean.depth_m, clean.cos.reshape(self.height,
-                                                                           self.width), stamp)
+        cos = clean.cos.reshape(self.height, self.width)
+        noise = self.noise.config
+        if clean.sigma is None and noise.enabled and noise.depth_noise:
+            clean.sigma = self.noise.sigma(clean.depth_m, cos)  # the pose's, like its cast
+        noisy, report = self.noise.apply(clean.depth_m, cos, stamp, clean.sigma)
         depth = np.round(noisy * (1.0 / DEPTH_SCALE)).astype(np.uint16)
         t3 = time.perf_counter()
         cast = (0.0, 0.0) if reused else (clean.cast_ms, clean.links_ms)
