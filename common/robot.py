@@ -354,3 +354,32 @@ def max_joint_jump_in_profile(q: np.ndarray, reachable: np.ndarray,
     same = profile[1:] == profile[:-1]
     steps = np.abs(np.diff(np.asarray(q, dtype=float)[visited], axis=0)).max(axis=1)
     return float(steps[same].max()) if same.any() else 0.0
+
+
+BRANCH_JUMP_RAD = 0.5  # a larger single-joint change, beyond the camera's turn, reconfigures
+
+
+def reconfigured(q_from: np.ndarray, q_to: np.ndarray, axes_from: np.ndarray,
+                 axes_to: np.ndarray) -> np.ndarray:
+    """Whether each move q_from[i] -> q_to[i] is a reconfiguration: a single joint changes
+    by more than BRANCH_JUMP_RAD plus twice the angle the optical axis turns between the
+    two targets (a wrist turns with the camera; around a pipe, neighbours' axes differ
+    by some 25 degrees and the joints by up to 0.8 rad without any change of branch)."""
+    turn = np.arccos(np.clip(np.einsum("ij,ij->i", axes_from, axes_to), -1.0, 1.0))
+    jumped: np.ndarray = np.abs(q_to - q_from).max(axis=1) > BRANCH_JUMP_RAD + 2.0 * turn
+    return jumped
+
+
+def profile_reconfigurations(q: np.ndarray, reachable: np.ndarray, profile_ids: np.ndarray,
+                             axes: np.ndarray) -> list[tuple[int, int, int, float]]:
+    """Every reconfiguration (`reconfigured`) between neighbouring reachable targets of one
+    profile, in path order: (from target, to target, profile, largest joint change rad)."""
+    visited = np.flatnonzero(np.asarray(reachable, dtype=bool))
+    if len(visited) < 2:
+        return []
+    a, b = visited[:-1], visited[1:]
+    profile = np.asarray(profile_ids)
+    q = np.asarray(q, dtype=float)
+    found = (profile[a] == profile[b]) & reconfigured(q[a], q[b], axes[a], axes[b])
+    return [(int(i), int(j), int(profile[i]), float(np.abs(q[j] - q[i]).max()))
+            for i, j in zip(a[found], b[found])]

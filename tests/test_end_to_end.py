@@ -48,7 +48,8 @@ def test_demo_command_runs_a_full_inspection(tmp_path: Path):
     text = result.stdout
     for label in ("frames", "points in cloud", "clusters", "profiles", "targets", "reachable",
                   "path length (m)", "cycle time (s)", "time capture (ms)", "shots taken",
-                  "shots missed", "inspected share", "gaps", "in-profile jump (rad)"):
+                  "shots missed", "inspected share", "gaps", "in-profile jump (rad)",
+                  "in-profile reconfigurations"):
         assert label in text, text
     counts = _channels_and_counts(next(out.glob("*.mcap")))
     for key in ("sampler/cloud", "profiler/clusters", "profiler/profiles", "targets/targets",

@@ -219,11 +219,24 @@ def test_the_jump_in_a_profile_skips_unreachable_targets_and_transits_between_pr
     assert max_joint_jump_in_profile(q[:1], reachable[:1], profiles[:1]) == 0.0
 
 
+def test_the_reconfigurations_inside_profiles_are_listed_where_they_are():
+    from common.robot import profile_reconfigurations
+
+    q = np.zeros((6, 7))
+    q[2, 3] = 9.0  # unreachable: never visited
+    q[3:, 5] = [2.0, 6.0, 6.1]  # 1 -> 3 inside profile 0; 3 -> 4 a transit between profiles
+    reachable = np.array([True, True, False, True, True, True])
+    profiles = np.array([0, 0, 0, 0, 1, 1])
+    down = np.tile([0.0, 0.0, -1.0], (6, 1))
+    assert profile_reconfigurations(q, reachable, profiles, down) == [(1, 3, 0, 2.0)]
+    assert profile_reconfigurations(q[:1], reachable[:1], profiles[:1], down[:1]) == []
+
+
 def test_a_reconfiguration_is_a_joint_change_beyond_what_the_camera_turn_needs():
     """Around a pipe, neighbours' optical axes differ by some 25 degrees and their joints
     by up to 0.8 rad on one branch: not a reconfiguration, so the branch choice does not
     spend its passes on them; 1.9 rad there is one, and so is 0.6 rad without a turn."""
-    from services.motion.plan import reconfigured
+    from common.robot import reconfigured
 
     down = np.array([[0.0, 0.0, -1.0]] * 3)
     turn = np.radians(25.0)

@@ -20,7 +20,7 @@ import numpy as np
 
 from common import messages as m
 from common.geometry import matrix_to_pose7, pose7_to_matrix
-from common.robot import CAMERA_FRAME
+from common.robot import CAMERA_FRAME, reconfigured
 from services.motion.collision import CollisionChecker
 from services.motion.ik import IkResult, IkSolver
 from services.motion.trajectory import Limits, Trajectory, build_trajectory
@@ -48,20 +48,9 @@ def unreachable_summary(ik: IkResult, limit: int = 5) -> str:
     return f"{len(bad)} of {len(ik)} targets unreachable ({shown}{more})"
 
 
-BRANCH_JUMP_RAD = 0.5  # a larger single-joint change, beyond the camera's turn, reconfigures
 # At most this many reconfigurations are tried per plan, each an IK solve over the rest of
 # its profile: a bound on the planning time (the wave sheet's plan has 15).
 BRANCH_TRIES = 64
-
-
-def reconfigured(q_from: np.ndarray, q_to: np.ndarray, axes_from: np.ndarray,
-                 axes_to: np.ndarray) -> np.ndarray:
-    """Whether each move q_from[i] -> q_to[i] is a reconfiguration: a single joint changes
-    by more than BRANCH_JUMP_RAD plus twice the angle the optical axis turns between the
-    two targets (a wrist turns with the camera; around a pipe, neighbours' axes differ
-    by some 25 degrees and the joints by up to 0.8 rad without any change of branch)."""
-    turn = np.arccos(np.clip(np.einsum("ij,ij->i", axes_from, axes_to), -1.0, 1.0))
-    return np.abs(q_to - q_from).max(axis=1) > BRANCH_JUMP_RAD + 2.0 * turn
 
 
 def choose_branches(solver: IkSolver, poses: np.ndarray, ik: IkResult, frame: str,

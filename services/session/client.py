@@ -192,6 +192,7 @@ def print_summary(summary: dict[str, Any], echo: Callable[[str], None] = print) 
             ("path_length_m", "path length (m)"),
             ("cycle_time_s", "cycle time (s)"), ("max_joint_jump_rad", "largest joint jump (rad)"),
             ("max_joint_jump_in_profile_rad", "in-profile jump (rad)"),
+            ("reconfigurations_in_profiles", "in-profile reconfigurations"),
             ("saved_path", "saved path"), ("inspection_folder", "inspection folder")]
     echo("\nsummary")
     for key, label in rows:
@@ -205,6 +206,12 @@ def print_summary(summary: dict[str, Any], echo: Callable[[str], None] = print) 
     for kind, count in sorted(summary.get("unreachable_reasons", {}).items(),
                               key=lambda item: -item[1]):
         echo(f"  {'  unreachable: ' + kind:<26} {count}")
+    swings = summary.get("reconfiguration_list", [])
+    for item in swings[:5]:
+        echo(f"  {'  reconfiguration':<26} profile {item['profile']}: targets "
+             f"{item['from_target']} -> {item['to_target']}, {item['joint_change_rad']} rad")
+    if len(swings) > 5:
+        echo(f"  {'  reconfiguration':<26} and {len(swings) - 5} more (--json lists all)")
     for stage, ms in summary.get("timings_ms", {}).items():
         echo(f"  {'time ' + stage + ' (ms)':<26} {ms}")
 

@@ -29,7 +29,7 @@ from common import messages as m
 from common.bus import Bus, BusError, NoReply, Refused
 from common.config import Config
 from common.geometry import pose7_to_matrix
-from common.robot import max_joint_jump_in_profile
+from common.robot import max_joint_jump_in_profile, profile_reconfigurations
 from services.session.requests import BUSY_RETRY_S, Inbox, RequestClient, StepFailed
 from services.session.shots import ShotError
 
@@ -432,7 +432,13 @@ class InspectionSession:
         reachable = int(plan.reachable.sum())
         unreachable = [{"target": i, "reason": r} for i, r in enumerate(plan.reasons) if r]
         in_profile = max_joint_jump_in_profile(plan.q, plan.reachable, targets.profile_ids)
+        swings = profile_reconfigurations(plan.q, plan.reachable, targets.profile_ids,
+                                          pose7_to_matrix(targets.camera_poses)[:, :3, 2])
         if record:
+            self.summary["reconfigurations_in_profiles"] = len(swings)
+            self.summary["reconfiguration_list"] = [
+                {"from_target": a, "to_target": b, "profile": p, "joint_change_rad": round(j, 3)}
+                for a, b, p, j in swings]
             self.summary.update(
                 reachable=self.summary.get("reachable", 0) + reachable,
                 unreachable=self.summary.get("unreachable", 0) + len(unreachable),
@@ -445,7 +451,8 @@ class InspectionSession:
                 why[kind] = why.get(kind, 0) + 1
         self.report("ik", f"{reachable}/{len(plan.q)} reachable, cycle {plan.cycle_time_s:.1f} s,"
                     f" largest joint jump {plan.max_joint_jump_rad:.2f} rad "
-                    f"({in_profile:.2f} inside a profile)", 0.7,
+                    f"({in_profile:.2f} inside a profile, {len(swings)} reconfiguration(s) "
+                    f"there)", 0.7,
                     reachable=reachable, unreachable=unreachable[:50])
         return plan
 
