@@ -325,8 +325,10 @@ def test_full_disk_is_reported_and_no_message_is_lost(make_bus, port: int, small
     expected = {f"{p}-{i}" for p, n in (("before", 10), ("during", 20), ("after", 5))
                 for i in range(n)}
     assert expected <= steps, sorted(expected - steps)
+    # one report for the episode, not one per message (and a reminder every REMIND_S)
     reports = [e for e in errors if e.service == "recorder"]
-    assert len(reports) == 1 and "holding messages in memory" in reports[0].reason, reports
+    assert 1 <= len(reports) <= 2, reports
+    assert all("holding messages in memory" in e.reason for e in reports), reports
     assert "recording again" in log
 
 

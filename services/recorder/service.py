@@ -22,6 +22,8 @@ log = logging.getLogger(__name__)
 FRAME_QUEUE = 30
 # While the file cannot be written, try a new one at most this often.
 RETRY_S = 2.0
+# ... and report it again this often, for the clients that joined since the first report.
+REMIND_S = 5.0
 # Buffers from this size up are mapped apart from the heap, and unmapped when freed.
 MMAP_THRESHOLD_BYTES = 128 * 1024
 M_MMAP_THRESHOLD = -3  # glibc's mallopt parameter
@@ -69,6 +71,7 @@ class RecorderService:
         self._backlog_bytes = 0
         self.lost = 0  # messages that never reached a file
         self._failing_since: float | None = None
+        self._failure_reported = 0.0  # time.monotonic() of the last report of the episode
         self._closed = False  # after stop: a late message is counted lost, not a new file
         self._last_attempt = 0.0
         self._lock = threading.Lock()  # one writer at a time, so the backlog stays in order
@@ -171,13 +174,18 @@ class RecorderService:
     def _failed(self, exc: RecorderError) -> None:
         """Called with the lock held."""
         self._hold(exc.unwritten)
+        now = time.monotonic()
         first = self._failing_since is None
         if first:
-            self._failing_since = time.monotonic()
-        self._last_attempt = time.monotonic()
-        if first:  # one report per failing episode, not one per message
+            self._failing_since = now
+        self._last_attempt = now
+        # one report per failing episode, not one per message, and again every REMIND_S
+        if first or now - self._failure_reported >= REMIND_S:
+            self._failure_reported = now
+            since = "" if first else f" (failing for {now - self._failing_since:.0f} s)"
             self.bus.report_error(self.keys.everything, f"{exc}; holding messages in "
-                                  f"memory (frames are dropped) until it can write again")
+                                  f"memory (frames are dropped) until it can write again"
+                                  f"{since}")
 
     def _flush_loop(self) -> None:
         interval = self.recorder.flush_interval_s / 2
