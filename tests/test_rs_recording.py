@@ -60,6 +60,21 @@ def test_a_recording_plays_back_every_frame_bit_for_bit(tmp_path: Path):
     assert len({f.depth.tobytes() for f in played}) >= 3  # it plays on, not one frame
 
 
+def test_a_short_recording_plays_on_in_a_loop(tmp_path: Path):
+    # librealsense's own repeat left a two-frame recording stopped in about one run in ten
+    config = load_config(overrides=SMALL, env={})
+    frames, q = _frames(config, 2)
+    path = tmp_path / "short.db3"
+    write_recording(path, frames, config.camera.fps)
+    camera = RealSenseCamera(config.camera, bag_file=path)
+    try:
+        played = [camera.render(q, seq=k) for k in range(24)]
+    finally:
+        camera.close()
+    recorded = {f.depth.tobytes() for f in frames}
+    assert {f.depth.tobytes() for f in played} == recorded
+
+
 def test_a_recording_holds_one_format_and_a_known_suffix(tmp_path: Path):
     config = load_config(overrides=SMALL, env={})
     frames, _ = _frames(config, 1)

@@ -24,6 +24,8 @@ from common.messages import CameraInfo, RgbdFrame
 from common.robot import CAMERA_FRAME, PandaModel, hand_camera
 
 FRAME_TIMEOUT_MS = 5000
+# how often a wait for a recording's next frame checks whether its playback has ended
+PLAYBACK_POLL_MS = 50
 # a device timestamp further than this from the arrival is not on the host clock
 # (a clock not synchronised yet, or a recording's time): the arrival is used instead
 MAX_STAMP_OFFSET_S = 1.0
@@ -112,18 +114,17 @@ class RealSenseCamera:
         self.pipeline = rs.pipeline()
         cfg = rs.config()
         if self.bag_file is not None:
-            cfg.enable_device_from_file(str(self.bag_file), repeat_playback=True)
+            # looped here rather than by librealsense, whose repeat now and then leaves a
+            # short recording stopped for good
+            cfg.enable_device_from_file(str(self.bag_file), repeat_playback=False)
         else:
             if camera.serial:
                 cfg.enable_device(camera.serial)
             fps = int(round(camera.fps))
             cfg.enable_stream(rs.stream.depth, camera.width, camera.height, rs.format.z16, fps)
             cfg.enable_stream(rs.stream.color, camera.width, camera.height, rs.format.rgb8, fps)
-        try:
-            profile = self.pipeline.start(cfg)
-        except RuntimeError as exc:
-            source = f"bag file {self.bag_file}" if self.bag_file else "the device"
-            raise RealSenseError(f"cannot start streaming from {source}: {exc}") from None
+        self._config = cfg
+        profile = self._start()
         self._exposure_key = rs.frame_metadata_value.actual_exposure  # microseconds
         self.depth_scale = profile.get_device().first_depth_sensor().get_depth_scale()
         color = profile.get_stream(rs.stream.color).as_video_stream_profile()
@@ -137,6 +138,30 @@ class RealSenseCamera:
         self.distortion_model, self.distortion = lens_of(intr, rs)
         self.model_name = profile.get_device().get_info(rs.camera_info.name)
 
+    def _start(self) -> Any:
+        try:
+            profile = self.pipeline.start(self._config)
+        except RuntimeError as exc:
+            source = f"bag file {self.bag_file}" if self.bag_file else "the device"
+            raise RealSenseError(f"cannot start streaming from {source}: {exc}") from None
+        self._playback = (profile.get_device().as_playback() if self.bag_file is not None
+                          else None)
+        return profile
+
+    def _wait_for_frames(self) -> Any:
+        """The next frameset; a recording that has played to its end starts again."""
+        if self._playback is None:
+            return self.pipeline.wait_for_frames(FRAME_TIMEOUT_MS)
+        deadline = time.monotonic() + FRAME_TIMEOUT_MS / 1e3
+        while time.monotonic() < deadline:
+            ok, frames = self.pipeline.try_wait_for_frames(PLAYBACK_POLL_MS)
+            if ok:
+                return frames
+            if self._playback.current_status() == self.rs.playback_status.stopped:
+                self.pipeline.stop()
+                self._start()
+        raise RuntimeError(f"Frame didn't arrive within {FRAME_TIMEOUT_MS}")
+
     def info(self) -> CameraInfo:
         c = self.camera
         return CameraInfo(camera_id=c.camera_id, model=self.model_name, width=self.width,
@@ -148,7 +173,7 @@ class RealSenseCamera:
                joints_at: Callable[[float], np.ndarray] | None = None) -> RgbdFrame:
         """The next frame, posed by `q`, or by `joints_at(its stamp)` when given."""
         try:
-            frames = self.pipeline.wait_for_frames(FRAME_TIMEOUT_MS)
+            frames = self._wait_for_frames()
         except RuntimeError as exc:
             raise RealSenseError(f"no frame within {FRAME_TIMEOUT_MS} ms: {exc}") from None
         arrival = time.time()
