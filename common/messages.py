@@ -735,11 +735,13 @@ class MotionResult(Message):
     the simulated arm, which is where it is commanded to be)."""
 
     TYPE = "MotionResult"
-    VERSION = 2
+    VERSION = 3  # 3: the refused status
     stamp: float = field(default_factory=now)
     request_id: str
     command: str
-    status: str  # completed, stopped, aborted, failed
+    # completed; stopped (on request); aborted (policy: unreachable targets); failed (on the
+    # arm, or an error while moving); refused (not carried out: the arm did not move)
+    status: str
     executed_targets: int = 0
     total_targets: int = 0
     reason: str = ""

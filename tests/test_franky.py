@@ -230,7 +230,7 @@ def test_an_arm_error_on_the_bus_names_libfranka_s_message_and_its_target(
         moved = result_of(inbox, command(cmd, command="move_to", start_pose="down_med"))
         assert moved.status == "completed" and moved.tracking_error_max_rad > 0, moved
         nothing = result_of(inbox, command(cmd, command="recover"))
-        assert nothing.status == "failed" and "no error" in nothing.reason
+        assert nothing.status == "refused" and "no error" in nothing.reason
         # Targets along a line in front of the camera, 5 cm apart.
         T = PandaModel().fk(np.array(config.start_poses["down_med"].joints), CAMERA_FRAME)
         poses = []

@@ -214,7 +214,7 @@ def test_pause_resume_and_stop_on_the_bus(service) -> None:
     goal = np.array(svc.config.start_poses["front_med"].joints)
     assert np.abs(svc.arm.state().q - goal).max() > 0.1
     again = result_of(inbox, command(cmd, command="resume"))
-    assert again.status == "failed" and "not paused" in again.reason
+    assert again.status == "refused" and "not paused" in again.reason
 
 
 def test_a_motion_command_sent_again_is_never_run_twice(service) -> None:
@@ -238,11 +238,11 @@ def test_a_motion_command_sent_again_is_never_run_twice(service) -> None:
 def test_bad_commands_are_answered_and_reported(service) -> None:
     svc, client, cmd, inbox, states = service()
     r = result_of(inbox, command(cmd, command="execute", plan_request_id="nope"))
-    assert r.status == "failed" and "no plan for request 'nope'" in r.reason
+    assert r.status == "refused" and "no plan for request 'nope'" in r.reason
     r = result_of(inbox, command(cmd, command="move_to", start_pose="upside_down"))
-    assert r.status == "failed" and "unknown start pose" in r.reason and "down_med" in r.reason
+    assert r.status == "refused" and "unknown start pose" in r.reason and "down_med" in r.reason
     r = result_of(inbox, command(cmd, command="move_to", q=[0, 0, 0, 0.5, 0, 1.5, 0]))
-    assert r.status == "failed" and "q[3]" in r.reason and "outside the limits" in r.reason
+    assert r.status == "refused" and "q[3]" in r.reason and "outside the limits" in r.reason
     raw = client.session.declare_publisher(client.keys.motion_command)
     raw.put(b"\x93not a command")
     assert wait_until(lambda: any(isinstance(x, m.ErrorReport) and x.service == "motion"

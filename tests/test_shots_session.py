@@ -274,4 +274,4 @@ def test_a_sweep_command_is_refused_unless_the_services_sweep(cell):
     result = session.requests.call("execute", "motion", m.MotionResult, command.request_id,
                                    lambda: session._motion.put(command), resend=False,
                                    timeout=10)
-    assert result.status == "failed" and result.reason == "a sweep needs shots.execution sweep"
+    assert result.status == "refused" and result.reason == "a sweep needs shots.execution sweep"

@@ -163,8 +163,8 @@ class MotionService:
     # -- commands ------------------------------------------------------------------------
     def _result(self, cmd: m.MotionCommand, status: str, reason: str = "",
                 executed: int = 0, total: int = 0, outcome: FollowOutcome | None = None) -> None:
-        if status == "failed":
-            log.warning("%s %s failed: %s", cmd.command, cmd.request_id, reason)
+        if status in ("failed", "refused"):
+            log.warning("%s %s %s: %s", cmd.command, cmd.request_id, status, reason)
         result = m.MotionResult(
             request_id=cmd.request_id, command=cmd.command, status=status,
             executed_targets=executed, total_targets=total, reason=reason)
@@ -191,7 +191,7 @@ class MotionService:
             if done:
                 self._result(cmd, "completed")
             else:
-                self._result(cmd, "failed",
+                self._result(cmd, "refused",
                              f"nothing to {cmd.command}: {self._NOTHING_TO[cmd.command]}")
             return
         if self._commands.repeated(cmd.request_id):
@@ -203,7 +203,7 @@ class MotionService:
         if job is None:
             return
         if not self._busy.acquire(blocking=False):
-            self._result(cmd, "failed", "the arm is busy with another motion (stop it first)")
+            self._result(cmd, "refused", "the arm is busy with another motion (stop it first)")
             return
         self._worker = threading.Thread(target=self._run, args=(cmd, *job),
                                         name=f"motion:{cmd.request_id}", daemon=True)
@@ -214,7 +214,7 @@ class MotionService:
             kept = self._plans.get(cmd.plan_request_id)
         planned = kept[0] if kept is not None else None
         if planned is None:
-            self._result(cmd, "failed", f"no plan for request {cmd.plan_request_id!r} "
+            self._result(cmd, "refused", f"no plan for request {cmd.plan_request_id!r} "
                          "(query motion/ik with the targets first)")
             return None
         ik, total = planned.ik, len(planned.ik)
@@ -224,7 +224,7 @@ class MotionService:
             return None
         reach = np.flatnonzero(ik.reachable)
         if not len(reach):
-            self._result(cmd, "failed", f"nothing to execute: {unreachable_summary(ik)}",
+            self._result(cmd, "refused", f"nothing to execute: {unreachable_summary(ik)}",
                          total=total)
             return None
         note = f"skipped {unreachable_summary(ik)}" if len(reach) < total else ""
@@ -236,11 +236,11 @@ class MotionService:
         first, last = int(arrivals[0]), len(ids) - 1
         if cmd.sweep_from >= 0:
             if self.config.shots.execution != "sweep":
-                self._result(cmd, "failed", "a sweep needs shots.execution sweep", total=total)
+                self._result(cmd, "refused", "a sweep needs shots.execution sweep", total=total)
                 return None
             if not (0 <= cmd.sweep_from < cmd.target < total and ik.reachable[cmd.sweep_from]
                     and ik.reachable[cmd.target]):
-                self._result(cmd, "failed", f"no sweep from target {cmd.sweep_from} to "
+                self._result(cmd, "refused", f"no sweep from target {cmd.sweep_from} to "
                              f"{cmd.target}: both must be reachable targets of plan "
                              f"{cmd.plan_request_id!r}, in order", total=total)
                 return None
@@ -249,7 +249,7 @@ class MotionService:
             return ("sweep", waypoints[first:last + 1], ids[first:last + 1], total, "")
         if cmd.target >= 0:  # one target: the via poses after the target before it, then it
             if cmd.target >= total or not ik.reachable[cmd.target]:
-                self._result(cmd, "failed", f"target {cmd.target} is not a reachable target "
+                self._result(cmd, "refused", f"target {cmd.target} is not a reachable target "
                              f"of plan {cmd.plan_request_id!r} ({len(reach)} of {total} are)",
                              total=total)
                 return None
@@ -263,23 +263,23 @@ class MotionService:
         if cmd.start_pose:
             pose = self.config.start_poses.get(cmd.start_pose)
             if pose is None:
-                self._result(cmd, "failed", f"unknown start pose {cmd.start_pose!r} "
+                self._result(cmd, "refused", f"unknown start pose {cmd.start_pose!r} "
                              f"(known: {', '.join(sorted(self.config.start_poses))})")
                 return None
             goal = np.array(pose.joints)
         elif cmd.q:
             goal = np.array(cmd.q, dtype=float)
             if goal.shape != (7,):
-                self._result(cmd, "failed", f"q needs 7 joint angles, got {len(cmd.q)}")
+                self._result(cmd, "refused", f"q needs 7 joint angles, got {len(cmd.q)}")
                 return None
         else:
-            self._result(cmd, "failed", "move_to needs start_pose or q")
+            self._result(cmd, "refused", "move_to needs start_pose or q")
             return None
         lim = self.joint_limits
         outside = np.flatnonzero((goal < lim.lower) | (goal > lim.upper))
         if outside.size:
             j = int(outside[0])
-            self._result(cmd, "failed", f"q[{j}] = {goal[j]:.4f} rad is outside the limits "
+            self._result(cmd, "refused", f"q[{j}] = {goal[j]:.4f} rad is outside the limits "
                          f"[{lim.lower[j]:.4f}, {lim.upper[j]:.4f}]")
             return None
         waypoints = goal[None]
@@ -289,7 +289,7 @@ class MotionService:
             if not reason:
                 waypoints, reason = self.route(self.arm.state().q, goal)
             if reason:
-                self._result(cmd, "failed", f"move to the goal collides: {reason}")
+                self._result(cmd, "refused", f"move to the goal collides: {reason}")
                 return None
         return ("move", waypoints, np.full(len(waypoints), -1), 1, "")
 
@@ -308,13 +308,13 @@ class MotionService:
                 trajectory = self.sweep(goals, ids)
                 reason = self.sweep_reason(trajectory)
                 if reason:
-                    self._result(cmd, "failed", f"the sweep collides: {reason}", total=total)
+                    self._result(cmd, "refused", f"the sweep collides: {reason}", total=total)
                     return
             else:  # re-timed from where the arm is now, through the plan's solutions
                 if self.collision is not None:
                     approach, reason = self.route(q_now, goals[0])
                     if reason:
-                        self._result(cmd, "failed", "approach to the first target collides: "
+                        self._result(cmd, "refused", "approach to the first target collides: "
                                      f"{reason}", total=total)
                         return
                     goals = np.vstack([approach[:-1], goals])

@@ -527,7 +527,7 @@ class InspectionSession:
             worst = max(worst, result.tracking_error_max_rad)
             squares += result.tracking_error_rms_rad ** 2 * result.duration_s
             moved_s += result.duration_s
-            if sweep_from >= 0 and result.status == "failed" and result.duration_s == 0.0:
+            if sweep_from >= 0 and result.status == "refused":
                 self.bus.report_error(self.bus.keys.shot, f"the sweep of targets "
                                       f"{offset + sweep_from}..{offset + i} was refused "
                                       f"({result.reason}); each is taken as a stop instead",
