@@ -6,6 +6,7 @@ import json
 import os
 import signal
 import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -352,3 +353,38 @@ def test_recorder_keeps_up_with_concurrent_writers(tmp_path: Path) -> None:
     assert [g.log_time_ns for g in got] == sorted(g.log_time_ns for g in got)
     assert [g.sequence for g in got] == list(range(1, 601))
     assert all(m.SessionStatus.decode(g.payload) == msg for g in got)
+
+
+_FREED_BUFFERS = """
+import gc, os, sys
+from services.recorder.service import give_back_freed_buffers
+if sys.argv[1] == "fixed" and not give_back_freed_buffers():
+    sys.exit(3)
+def rss_mb():
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+first = bytearray(1_200_000)
+del first  # the first free of a mapped buffer raises glibc's dynamic threshold
+rest = rss_mb()
+frames, others = [], []
+for _ in range(200):  # a burst of frame-sized buffers, other allocations in between
+    frames.append(bytearray(1_200_000))
+    others.append(bytearray(4000))
+del frames
+gc.collect()
+print(rss_mb() - rest)
+"""
+
+
+def test_the_recorder_gives_a_bursts_freed_frames_back() -> None:
+    def held_mb(mode: str) -> float:
+        out = subprocess.run([sys.executable, "-c", _FREED_BUFFERS, mode], cwd=ROOT,
+                             capture_output=True, text=True, timeout=60)
+        if out.returncode == 3:
+            pytest.skip("not glibc: no mmap threshold to fix")
+        assert out.returncode == 0, out.stderr
+        return float(out.stdout)
+
+    if held_mb("default") < 100:  # the 240 MB burst stays held under glibc's default
+        pytest.skip("this C library gives freed buffers back by itself")
+    assert held_mb("fixed") < 20
