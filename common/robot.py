@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import os
 import re
 import sys
 import tempfile
@@ -194,7 +195,7 @@ def _urdf_path(model: str, mount: Mount) -> Path:
     digest = hashlib.sha1(out_text.encode()).hexdigest()[:12]
     out = Path(tempfile.gettempdir()) / f"surfpath-{model}-{digest}.urdf"
     if not out.exists():
-        tmp = out.with_suffix(f".{id(out_text)}.tmp")
+        tmp = out.with_suffix(f".{os.getpid()}.tmp")  # test workers write it side by side
         tmp.write_text(out_text)
         tmp.replace(out)
     return out

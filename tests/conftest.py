@@ -19,6 +19,12 @@ from common.config import Config, load_config
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """The slow end-to-end tests first: the workers (`-n`, pytest-xdist) take tests in
+    this order, so the long ones run side by side rather than one of them last, alone."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
