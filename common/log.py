@@ -6,6 +6,24 @@ import logging
 import os
 import sys
 import types
+from typing import TextIO
+
+
+class StderrHandler(logging.StreamHandler[TextIO]):
+    """Writes to `sys.stderr` as it is when a record comes, not when the handler was made:
+    a command run in-process after another (a test's captured stderr, closed since) would
+    otherwise log into a closed file."""
+
+    def __init__(self) -> None:
+        super().__init__(sys.stderr)
+
+    @property
+    def stream(self) -> TextIO:
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, _: TextIO) -> None:
+        pass
 
 
 def setup_logging(name: str, level: str | None = None) -> logging.Logger:
@@ -14,7 +32,7 @@ def setup_logging(name: str, level: str | None = None) -> logging.Logger:
         level=level.upper(),
         format=f"%(asctime)s.%(msecs)03d {name} %(levelname)s %(name)s: %(message)s",
         datefmt="%H:%M:%S",
-        stream=sys.stderr,
+        handlers=[StderrHandler()],
         force=True,
     )
     logger = logging.getLogger(name)

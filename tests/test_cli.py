@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import io
+import logging
+import sys
 from pathlib import Path
 
 import pytest
 
 from common.cli import main as surfpath
+from common.log import setup_logging
 
 # Each: argv, and what the one-line error must name. None of these opens a bus.
 BAD = [
@@ -45,3 +49,16 @@ def test_bad_input_is_one_line_naming_it(argv: list[str], named: str, tmp_path: 
     err = capsys.readouterr().err.strip().splitlines()
     assert err and named in err[-1], err
     assert not any("Traceback" in line for line in err), err
+
+
+def test_a_command_logs_to_the_stderr_it_runs_under(monkeypatch: pytest.MonkeyPatch):
+    """A command run in-process after another, whose stderr (a test's capture) is closed
+    since, logs to its own (CI failed on `eval` logging into the closed one)."""
+    earlier, now = io.StringIO(), io.StringIO()
+    monkeypatch.setattr(sys, "stderr", earlier)
+    setup_logging("earlier")
+    earlier.close()
+    monkeypatch.setattr(sys, "stderr", now)
+    logging.getLogger("surfpath.test").warning("said after the earlier stderr closed")
+    assert "said after the earlier stderr closed" in now.getvalue()
+    assert "Logging error" not in now.getvalue()
