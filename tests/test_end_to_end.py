@@ -40,10 +40,15 @@ def _channels_and_counts(mcap: Path) -> dict[str, int]:
     return counts
 
 
+DEMO_TIMEOUT_S = 400  # about 180 s beside another worker; more on a loaded machine
+
+
+# the suite's 300 s per test would kill the worker before the demo's own timeout names it
+@pytest.mark.timeout(DEMO_TIMEOUT_S + 60)
 def test_demo_command_runs_a_full_inspection(tmp_path: Path):
     out = tmp_path / "demo"
     result = subprocess.run([sys.executable, "-m", "common.cli", "demo", "--out", str(out)],
-                            cwd=ROOT, capture_output=True, text=True, timeout=400)
+                            cwd=ROOT, capture_output=True, text=True, timeout=DEMO_TIMEOUT_S)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     text = result.stdout
     for label in ("frames", "points in cloud", "clusters", "profiles", "targets", "reachable",
