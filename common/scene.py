@@ -120,6 +120,17 @@ def scene_names() -> list[str]:
     return sorted(p.stem for p in SCENES_DIR.glob("*.yaml"))
 
 
+def inspection_scene_names() -> list[str]:
+    """The shipped scenes but those with a calibration board (a `charuco` object), which
+    are no inspection task; told from the files alone, as building a board needs OpenCV,
+    an optional dependency."""
+    def has_board(name: str) -> bool:
+        spec = yaml.safe_load((SCENES_DIR / f"{name}.yaml").read_text()) or {}
+        return any(isinstance(o, dict) and o.get("primitive") == "charuco"
+                   for o in spec.get("objects") or [])
+    return [name for name in scene_names() if not has_board(name)]
+
+
 def resolve_scene_path(path_or_name: str | Path) -> Path:
     text = str(path_or_name)
     candidate = Path(text)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -9,7 +11,16 @@ import pytest
 
 from common.config import Config
 from common.primitives import naca4, signed_volume
-from common.scene import PRIMITIVES, SCENES_DIR, SceneError, load_scene, parse_scene, scene_names
+from common.scene import (
+    PRIMITIVES,
+    SCENES_DIR,
+    SceneError,
+    inspection_scene_names,
+    load_scene,
+    parse_scene,
+    scene_names,
+)
+from conftest import ROOT
 
 SHIPPED = ("default", "strobe_sheet", "suction_roll", "bench", "wave_sheet", "sphere",
            "distractor", "car", "pipe", "pipe_elbow", "stepped_block", "pyramids", "hull")
@@ -24,6 +35,22 @@ def test_every_shipped_scene_loads_with_an_inspected_object():
         assert len(scene.object_mesh().triangles) > 0
         assert all(o.role in ("object", "distractor", "ground") for o in scene.objects)
         assert len(scene.all_meshes()) == len(scene.objects)
+
+
+def test_the_inspection_scenes_leave_out_the_calibration_board_and_load_without_opencv():
+    assert set(inspection_scene_names()) == set(scene_names()) - {"calibration"}
+    # `./run demo` installs no OpenCV, and `surfpath eval all` scores these scenes
+    script = ("import sys; sys.modules['cv2'] = None\n"
+              "from common.scene import inspection_scene_names, load_scene\n"
+              "print(len([load_scene(name) for name in inspection_scene_names()]))")
+    result = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True,
+                            text=True, timeout=120)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert int(result.stdout) == len(scene_names()) - 1
+    board = subprocess.run([sys.executable, "-c", "import sys; sys.modules['cv2'] = None\n"
+                            "from common.scene import load_scene\nload_scene('calibration')"],
+                           cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert board.returncode != 0 and "need OpenCV" in board.stderr
 
 
 def test_default_scene_is_an_aerofoil_in_front_of_the_robot_at_working_height():

@@ -29,7 +29,7 @@ from common.config import add_config_args, config_from_args
 from common.log import setup_logging
 from common.pipeline import PerceptionError
 from common.robot import select_model
-from common.scene import SceneError, load_scene, scene_names
+from common.scene import SceneError, inspection_scene_names, load_scene
 from services.evaluation.pipeline import EvaluationError, evaluate
 from services.evaluation.report import plot_scene
 from services.evaluation.thesis import format_table, run_table
@@ -149,9 +149,7 @@ def all_main(argv: list[str]) -> int:
                              "the calibration boards)")
     args, config = _parse(parser, argv, "runs per scene", "write the figures as JSON, plots beside")
     t0 = time.perf_counter()
-    scenes = [load_scene(name) for name in args.scenes or scene_names()]
-    if not args.scenes:  # a calibration board is no inspection task
-        scenes = [scene for scene in scenes if not scene.boards()]
+    scenes = [load_scene(name) for name in args.scenes or inspection_scene_names()]
     results: dict[str, Any] = {}
     rows = []
     for k, scene in enumerate(scenes, 1):
@@ -220,10 +218,11 @@ def strategies_main(argv: list[str]) -> int:
                     "views, stops, cycle time with stops and with sweeps, inspected "
                     "coverage and path length")
     parser.add_argument("--scenes", nargs="+", metavar="SCENE",
-                        help="scene names or files (default: every shipped scene)")
+                        help="scene names or files (default: every shipped scene but "
+                             "the calibration boards)")
     args, config = _parse(parser, argv, "runs per scene and strategy", "write the figures as JSON")
     t0 = time.perf_counter()
-    names = args.scenes or scene_names()
+    names = args.scenes or inspection_scene_names()
     results: dict[str, Any] = {}
     rows = []
     for name in names:
