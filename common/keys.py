@@ -28,6 +28,7 @@
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 from common import messages as m
@@ -54,6 +55,16 @@ KEY_TYPES: tuple[tuple[str, type[m.Message]], ...] = (
     ("session/coverage", m.CoverageMap),
     ("error", m.ErrorReport),
 )
+
+
+# per message on every key the recorder and the payload limit see: the matching was a
+# tenth of the recorder's time under a flood of requests. Bounded: keys can be anything.
+@functools.lru_cache(maxsize=4096)
+def _suffix_type(suffix: str) -> type[m.Message] | None:
+    for pattern, cls in KEY_TYPES:
+        if _matches(pattern, suffix):
+            return cls
+    return None
 
 
 def _matches(pattern: str, suffix: str) -> bool:
@@ -163,8 +174,4 @@ class Keys:
         """The message type carried on a concrete key, or None for a key not ours."""
         if not key.startswith(self.prefix + "/"):
             return None
-        suffix = key[len(self.prefix) + 1:]
-        for pattern, cls in KEY_TYPES:
-            if _matches(pattern, suffix):
-                return cls
-        return None
+        return _suffix_type(key[len(self.prefix) + 1:])

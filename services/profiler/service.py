@@ -337,12 +337,8 @@ class ProfilerService:
             self.bus.report_error(self.keys.profile_request, str(exc), request.request_id)
 
     def profiles(self, request: ProfileRequest) -> Profiles:
-        try:
-            params = build(PipelineConfig, {**to_dict(self.config.pipeline),
-                                            **request.parameters}, "parameters")
-        except ConfigError as exc:
-            raise ConfigError(f"ProfileRequest.{exc}") from None
-        mode = parse_mode(request.mode)
+        # the capture first: a request for an unknown one (a flood's) is answered before
+        # any work on its parameters
         with self._cond:
             entry = self._entries.get(request.capture)
             failed = request.capture in self._failed
@@ -353,6 +349,12 @@ class ProfilerService:
         if entry is None:
             raise PerceptionError(f"no clusters for capture {request.capture!r}, and no "
                                   f"capture of that id on the way (known: {known})")
+        try:
+            params = build(PipelineConfig, {**to_dict(self.config.pipeline),
+                                            **request.parameters}, "parameters")
+        except ConfigError as exc:
+            raise ConfigError(f"ProfileRequest.{exc}") from None
+        mode = parse_mode(request.mode)
         if any(getattr(params, k) != getattr(entry.params, k) for k in CLOUD_PARAMETERS):
             entry = self.cluster(entry.cloud, params)
             self._store(entry)
