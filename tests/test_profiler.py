@@ -324,6 +324,23 @@ def test_support_plane_is_the_floor_under_the_object_not_a_seat_or_the_object():
     assert np.array_equal(again[0], normal) and again[1] == d
 
 
+def test_a_small_part_on_a_large_floor_stands_on_it_and_strays_do_not():
+    """A part holding 1 % of the cloud makes the floor its support (it used to need 5 %,
+    and a ball 6 cm high on the floor was planned as the floor); a handful of stray
+    returns above a lone sheet leave the sheet the object."""
+    rng = np.random.default_rng(4)
+    floor = np.c_[rng.uniform(0.2, 0.8, 6000), rng.uniform(-0.3, 0.3, 6000),
+                  rng.normal(0.0, 0.003, 6000)]
+    part = np.c_[rng.uniform(0.44, 0.50, 60), rng.uniform(-0.03, 0.03, 60),
+                 rng.uniform(0.03, 0.06, 60)]
+    normal, d = stages.support_plane(np.vstack([floor, part]), 0.01, 0.02)
+    assert normal[2] > 0.999 and abs(d) < 0.003
+    strays = np.c_[rng.uniform(0.2, 0.8, stages.SUPPORT_MIN_STANDING - 1),
+                   rng.uniform(-0.3, 0.3, stages.SUPPORT_MIN_STANDING - 1),
+                   rng.uniform(0.03, 0.1, stages.SUPPORT_MIN_STANDING - 1)]
+    assert stages.support_plane(np.vstack([floor, strays]), 0.01, 0.02) is None
+
+
 def test_edge_points_are_those_with_one_sided_neighbourhoods():
     pts = sheet()
     normals = np.tile([0.0, 0.0, 1.0], (len(pts), 1))

@@ -365,6 +365,11 @@ SUPPORT_TILT_DEG = 10.0  # a support surface is horizontal within this
 SUPPORT_ATTEMPTS = 3  # planes tried, lowest first wins; a shelf or seat top is not support
 SUPPORT_ABOVE = 0.9  # share of the other points that must lie above a support plane
 SUPPORT_MIN_SHARE = 0.05  # of the cloud's points, for a plane to count as support
+# Points clearly off a plane that make it a support: a small part on a large floor holds
+# far fewer than SUPPORT_MIN_SHARE of the cloud (a ball 6 cm high at 0.5 m: about 1 %),
+# and the floor was then taken for the object. Fewer than a cluster that is kept
+# (`cluster_discard`'s default) are strays, and the plane is the object itself.
+SUPPORT_MIN_STANDING = 20
 
 
 def support_plane(points: np.ndarray, spacing: float, band: float, seed: int = 0
@@ -394,7 +399,7 @@ def support_plane(points: np.ndarray, spacing: float, band: float, seed: int = 0
         horizontal = normal[2] >= math.cos(math.radians(SUPPORT_TILT_DEG))
         height = points @ normal + d
         others = np.abs(height) > band
-        if others.sum() < SUPPORT_MIN_SHARE * len(points):
+        if others.sum() < SUPPORT_MIN_STANDING:
             return None  # nothing stands on it: the plane is the object itself
         above = (height[others] > 0).mean()
         if horizontal and above >= SUPPORT_ABOVE:
