@@ -397,7 +397,8 @@ def test_live_bridge_serves_the_bus_on_loopback(make_bus) -> None:
             assert len(received[8].entities) == len(collision_meshes())
     finally:
         bridge.stop()
-    assert not _listening_addresses(port)
+    # the server's runtime closes its listening socket just after stop() returns
+    assert wait_until(lambda: not _listening_addresses(port), 5), _listening_addresses(port)
 
 
 def test_live_bridge_binds_where_told(make_bus) -> None:

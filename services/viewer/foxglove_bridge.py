@@ -13,6 +13,7 @@ import time
 from typing import Any
 
 import foxglove
+from foxglove.websocket import ServerListener
 
 from common.bus import Bus
 from services.viewer.bus_view import BusView
@@ -23,10 +24,11 @@ log = logging.getLogger(__name__)
 SERVER_NAME = "surfpath"
 
 
-class _Listener:
+class _Listener(ServerListener):
     """Sends the robot's meshes again to a client that subscribes to them: a WebSocket
     has no latched messages, and the meshes go out once, with the first joint state (the
-    channel exists from then on)."""
+    channel exists from then on). The server calls every callback of `ServerListener`
+    (on_unsubscribe when a client leaves): the others are its defaults, which do nothing."""
 
     def __init__(self, bridge: FoxgloveBridge):
         self.bridge = bridge
